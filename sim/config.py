@@ -1,0 +1,347 @@
+"""Scenario files: TOML → frozen, typed, validated config (DESIGN.md, "Scenario files").
+
+Every section is a frozen dataclass whose fields carry their defaults, units (in the name) and allowed
+range (field metadata). `load_scenario(path)` validates strictly: an unknown key names the file and the
+closest valid key; a bad value names the key, the value and what is allowed. `to_toml(scenario)` writes
+the resolved scenario (every default filled in) for the run folder.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import difflib
+import math
+import tomllib
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+from sim.errors import ScenarioError
+from sim.vtypes import VTYPES
+
+
+def _range(lo: float | None = None, hi: float | None = None, *, lo_open: bool = False) -> dict:
+    """Field metadata: allowed closed range [lo, hi] ((lo, hi] with lo_open)."""
+    return {"lo": lo, "hi": hi, "lo_open": lo_open}
+
+
+def num(default: float, lo: float | None = None, hi: float | None = None, *, lo_open: bool = False):
+    return field(default=default, metadata=_range(lo, hi, lo_open=lo_open))
+
+
+@dataclass(frozen=True)
+class EnvironmentConfig:
+    terrain: bool = True
+    clutter: float = num(0.5, 0.0, 1.0)  # density of poles, barriers, signs, trees beside the road
+
+
+@dataclass(frozen=True)
+class RoadConfig:
+    kind: Literal["straight", "arc", "s_curve", "net", "opendrive"] = "straight"
+    length_m: float = num(400.0, 10.0, 20000.0)
+    lanes: int = num(3, 1, 8)
+    lane_width_m: float = num(3.5, 2.0, 6.0)
+    speed_limit_mps: float = num(27.8, 1.0, 70.0)
+    bidirectional: bool = False
+    grade_pct: float = num(0.0, -15.0, 15.0)
+    radius_m: float = num(300.0, 20.0, 100000.0)  # arc, s_curve
+    angle_deg: float = num(60.0, 1.0, 270.0)  # arc, s_curve (per bend)
+    path: str = ""  # net/opendrive: relative to the scenario file, or "sumo:tools/..."
+    reference_edge: str = ""  # net/opendrive: edge whose lanes define the road frame and the station
+    reference_lane: int = num(0, 0, 16)  # lane index on the reference edge (0 = rightmost, SUMO's order)
+    environment: EnvironmentConfig = field(default_factory=EnvironmentConfig)
+
+
+@dataclass(frozen=True)
+class TrafficConfig:
+    flow_veh_h: float = num(1800.0, 0.0, 20000.0)  # per direction
+    vtype_mix: dict = field(default_factory=lambda: {"passenger": 0.8, "truck": 0.15, "motorcycle": 0.05})
+    lane_change: Literal["none", "default", "aggressive"] = "default"
+    routes: str = ""  # net/opendrive: SUMO routes file (also "sumo:..."); empty: flows on the reference edge
+
+
+@dataclass(frozen=True)
+class SensorConfig:
+    model: str = "ouster-os1-64"  # a name from the sensor catalogue (`roadcal sensors`)
+    rate_hz: float = num(10.0, 0.0, 100.0, lo_open=True)
+    columns: int = num(1024, 1, 100000)
+    range_noise_m: float = num(0.03, 0.0, 1.0)  # 1-sigma Gaussian range noise
+    angle_jitter_deg: float = num(0.0, 0.0, 1.0)  # 1-sigma beam direction jitter
+    dropout: float = num(0.0, 0.0, 1.0)  # probability that a return is lost
+    motion_slice_s: float = num(0.0005, 0.0, 0.1)  # vehicle poses are re-evaluated every slice (0: per column)
+    threads: int = num(2, 1, 64)  # ray-casting threads (embreex releases the GIL)
+
+
+@dataclass(frozen=True)
+class MountConfig:
+    station_m: float = num(200.0, 0.0, 100000.0)  # along the reference lane
+    offset_m: float = num(6.0, -200.0, 200.0)  # lateral from the reference lane centre, + right of travel
+    height_m: float = num(6.0, 0.2, 100.0)  # above the road surface
+    roll_deg: float = num(0.0, -45.0, 45.0, lo_open=True)  # mis-mount, road frame, Z-Y-X
+    pitch_deg: float = num(0.0, -45.0, 45.0, lo_open=True)
+    yaw_deg: float = num(0.0, -90.0, 90.0, lo_open=True)
+
+
+@dataclass(frozen=True)
+class EventConfig:
+    at_s: float = num(0.0, 0.0)
+    kind: Literal["bump"] = "bump"
+    droll_deg: float = num(0.0, -45.0, 45.0)
+    dpitch_deg: float = num(0.0, -45.0, 45.0)
+    dyaw_deg: float = num(0.0, -90.0, 90.0)
+
+
+@dataclass(frozen=True)
+class CalibratorConfig:
+    name: str = "wen2023"
+    params: dict = field(default_factory=dict)  # the calibrator's own keys, checked by the calibrator
+
+
+@dataclass(frozen=True)
+class OutputConfig:
+    dir: str = "runs/{name}"
+    rrd: bool = True
+    export_frames: bool = False
+    rrd_every_n_frames: int = num(1, 1, 10000)  # decimation of logged scans for long runs
+
+
+@dataclass(frozen=True)
+class Scenario:
+    name: str
+    description: str = ""
+    seed: int = num(42, 0, 2**31 - 1)
+    duration_s: float = num(120.0, 0.0, 86400.0, lo_open=True)
+    step_s: float = num(0.1, 0.001, 1.0)
+    road: RoadConfig = field(default_factory=RoadConfig)
+    traffic: TrafficConfig = field(default_factory=TrafficConfig)
+    sensor: SensorConfig = field(default_factory=SensorConfig)
+    mount: MountConfig = field(default_factory=MountConfig)
+    events: tuple[EventConfig, ...] = ()
+    calibrator: CalibratorConfig = field(default_factory=CalibratorConfig)
+    output: OutputConfig = field(default_factory=OutputConfig)
+    source: str = field(default="", compare=False)  # the file it was read from (not written back)
+
+
+_FREE_TABLES = {("calibrator",)}  # sections whose unknown keys are passed on (to the calibrator)
+
+
+def _allowed(meta: dict) -> str:
+    lo, hi = meta.get("lo"), meta.get("hi")
+    left = "(" if meta.get("lo_open") else "["
+    if lo is not None and hi is not None:
+        return f"{left}{lo:g}, {hi:g}]"
+    if lo is not None:
+        return f"{'>' if meta.get('lo_open') else '>='} {lo:g}"
+    return f"<= {hi:g}"
+
+
+def _bad(where: str, key: str, value: Any, allowed: str) -> ScenarioError:
+    return ScenarioError(f"{where}: {key} = {value!r} is not allowed; expected {allowed}")
+
+
+def _check_value(where: str, key: str, value: Any, ftype: Any, meta: dict) -> Any:
+    """Type- and range-check one scalar; returns the value converted to the field's type."""
+    origin = typing.get_origin(ftype)
+    if origin is Literal:
+        choices = typing.get_args(ftype)
+        if value not in choices:
+            raise _bad(where, key, value, "one of " + " | ".join(choices))
+        return value
+    if ftype is bool:
+        if not isinstance(value, bool):
+            raise _bad(where, key, value, "true or false")
+        return value
+    if ftype is str:
+        if not isinstance(value, str):
+            raise _bad(where, key, value, "a string")
+        return value
+    if ftype in (int, float):
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise _bad(where, key, value, f"a number {_allowed(meta)}" if meta else "a number")
+        if ftype is int and not float(value).is_integer():
+            raise _bad(where, key, value, f"an integer {_allowed(meta)}")
+        if not math.isfinite(value):
+            raise _bad(where, key, value, f"a finite number {_allowed(meta)}")
+        lo, hi = meta.get("lo"), meta.get("hi")
+        if (lo is not None and (value < lo or (meta.get("lo_open") and value == lo))) or (
+            hi is not None and value > hi
+        ):
+            raise _bad(where, key, value, _allowed(meta))
+        return ftype(value)
+    if ftype is dict:
+        if not isinstance(value, dict):
+            raise _bad(where, key, value, "a table")
+        return dict(value)
+    raise AssertionError(f"unhandled field type {ftype!r}")
+
+
+def _build(cls: type, table: dict, file: str, prefix: str) -> Any:
+    """Validate `table` against dataclass `cls`; `prefix` is the dotted TOML path of the table."""
+    hints = typing.get_type_hints(cls)
+    fields = {f.name: f for f in dataclasses.fields(cls) if f.name != "source"}
+    kwargs: dict[str, Any] = {}
+    extra: dict[str, Any] = {}
+    for key, value in table.items():
+        dotted = f"{prefix}{key}"
+        if key not in fields or key == "params":
+            if tuple(prefix.rstrip(".").split(".")) in _FREE_TABLES:
+                extra[key] = value
+                continue
+            close = difflib.get_close_matches(key, list(fields), n=1)
+            hint = f"; did you mean '{prefix}{close[0]}'?" if close else f"; valid keys: {', '.join(fields)}"
+            raise ScenarioError(f"{file}: unknown key '{dotted}'{hint}")
+        ftype = hints[key]
+        if dataclasses.is_dataclass(ftype):
+            if not isinstance(value, dict):
+                raise _bad(file, dotted, value, "a table")
+            kwargs[key] = _build(ftype, value, file, dotted + ".")
+        elif typing.get_origin(ftype) is tuple:  # [[events]]
+            item_cls = typing.get_args(ftype)[0]
+            if not isinstance(value, list) or not all(isinstance(v, dict) for v in value):
+                raise _bad(file, dotted, value, "an array of tables ([[events]])")
+            kwargs[key] = tuple(_build(item_cls, v, file, f"{dotted}[{i}].") for i, v in enumerate(value))
+        else:
+            kwargs[key] = _check_value(file, dotted, value, ftype, dict(fields[key].metadata))
+    if extra:
+        kwargs["params"] = extra
+    missing = [f.name for f in fields.values() if f.default is dataclasses.MISSING
+               and f.default_factory is dataclasses.MISSING and f.name not in kwargs]
+    if missing:
+        raise ScenarioError(f"{file}: missing required key '{prefix}{missing[0]}'")
+    return cls(**kwargs)
+
+
+def _check_cross(s: Scenario, file: str) -> None:
+    """Checks that involve more than one key."""
+    mix = s.traffic.vtype_mix
+    for vtype, share in mix.items():
+        if vtype not in VTYPES:
+            close = difflib.get_close_matches(vtype, VTYPES, n=1)
+            hint = f"; did you mean '{close[0]}'?" if close else ""
+            raise ScenarioError(
+                f"{file}: traffic.vtype_mix.{vtype} is not a vehicle type; allowed: {', '.join(VTYPES)}{hint}")
+        if isinstance(share, bool) or not isinstance(share, (int, float)) or not 0 <= share <= 1:
+            raise _bad(file, f"traffic.vtype_mix.{vtype}", share, "a share in [0, 1]")
+    if mix and sum(mix.values()) <= 0:
+        raise _bad(file, "traffic.vtype_mix", mix, "shares that sum to more than 0")
+    if s.road.kind in ("net", "opendrive"):
+        if not s.road.path:
+            raise ScenarioError(f"{file}: road.path is required when road.kind = '{s.road.kind}'")
+        if not s.road.reference_edge:
+            raise ScenarioError(f"{file}: road.reference_edge is required when road.kind = '{s.road.kind}'")
+    for i, ev in enumerate(s.events):
+        if ev.at_s > s.duration_s:
+            raise _bad(file, f"events[{i}].at_s", ev.at_s, f"a time within the run [0, {s.duration_s:g}]")
+
+
+def parse_scenario(data: dict, file: str = "<scenario>") -> Scenario:
+    """Validate a parsed TOML document (dict) into a Scenario."""
+    scenario = _build(Scenario, data, file, "")
+    _check_cross(scenario, file)
+    return dataclasses.replace(scenario, source=file)
+
+
+def load_scenario(path: str | Path) -> Scenario:
+    """Read and validate a scenario TOML file. Raises ScenarioError with a one-line message."""
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise ScenarioError(f"scenario file not found: {path}") from None
+    except OSError as exc:
+        raise ScenarioError(f"cannot read scenario file {path}: {exc.strerror}") from None
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ScenarioError(f"{path}: not valid TOML: {exc}") from None
+    return parse_scenario(data, str(path))
+
+
+def with_overrides(s: Scenario, **changes: Any) -> Scenario:
+    """A copy with dotted-key overrides, validated like the file: with_overrides(s, **{"mount.yaw_deg": 3})."""
+    data = to_dict(s)
+    for dotted, value in changes.items():
+        *parents, leaf = dotted.split(".")
+        table = data
+        for p in parents:
+            table = table.setdefault(p, {})
+        table[leaf] = value
+    return parse_scenario(data, s.source or "<overrides>")
+
+
+def resolve_path(s: Scenario, value: str) -> Path:
+    """A file named in the scenario: "sumo:..." is under SUMO_HOME, else relative to the scenario file."""
+    if value.startswith("sumo:"):
+        import sumo  # the eclipse-sumo wheel
+
+        return Path(sumo.SUMO_HOME) / value[len("sumo:"):]
+    p = Path(value)
+    if not p.is_absolute() and s.source and not s.source.startswith("<"):
+        p = Path(s.source).parent / p
+    return p
+
+
+# ---- writing the resolved scenario -------------------------------------------------------------------
+
+def to_dict(obj: Any) -> Any:
+    """Dataclass tree → plain dicts/lists (calibrator params flattened into the calibrator table)."""
+    if dataclasses.is_dataclass(obj):
+        out: dict[str, Any] = {}
+        for f in dataclasses.fields(obj):
+            if f.name == "source":
+                continue
+            value = getattr(obj, f.name)
+            if isinstance(obj, CalibratorConfig) and f.name == "params":
+                out.update(value)
+            else:
+                out[f.name] = to_dict(value)
+        return out
+    if isinstance(obj, (list, tuple)):
+        return [to_dict(v) for v in obj]
+    if isinstance(obj, dict):
+        return {k: to_dict(v) for k, v in obj.items()}
+    return obj
+
+
+def _toml_scalar(v: Any) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, int):
+        return str(v)
+    if isinstance(v, float):
+        return repr(v)
+    if isinstance(v, str):
+        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(v, dict):
+        return "{ " + ", ".join(f"{k} = {_toml_scalar(x)}" for k, x in v.items()) + " }"
+    if isinstance(v, list):
+        return "[" + ", ".join(_toml_scalar(x) for x in v) + "]"
+    raise TypeError(f"cannot write {v!r} to TOML")
+
+
+def _write_table(lines: list[str], name: str, table: dict) -> None:
+    scalars = {k: v for k, v in table.items()
+               if not (isinstance(v, dict) and k != "vtype_mix") and not (isinstance(v, list) and v and
+                                                                        isinstance(v[0], dict))}
+    if name:
+        lines.append(f"\n[{name}]")
+    for k, v in scalars.items():
+        lines.append(f"{k} = {_toml_scalar(v)}")
+    for k, v in table.items():
+        if k in scalars:
+            continue
+        full = f"{name}.{k}" if name else k
+        if isinstance(v, list):
+            for item in v:
+                lines.append(f"\n[[{full}]]")
+                lines.extend(f"{ik} = {_toml_scalar(iv)}" for ik, iv in item.items())
+        else:
+            _write_table(lines, full, v)
+
+
+def to_toml(s: Scenario) -> str:
+    """The resolved scenario as TOML text; parse_scenario(tomllib.loads(to_toml(s))) == s."""
+    lines: list[str] = ["# resolved scenario: every default filled in"]
+    _write_table(lines, "", to_dict(s))
+    return "\n".join(lines) + "\n"
