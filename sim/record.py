@@ -1,0 +1,211 @@
+"""Recording to rerun: ground truth against the estimate, per frame (DESIGN.md outputs, `recording.rrd`).
+
+Everything is logged in the `site` frame: world axes, origin at the sensor (OSM nets have km offsets that
+a float32 viewer cannot hold). The entity tree:
+
+    site/scene/{road,terrain,clutter}   static meshes, logged once
+    site/road                           the road frame at the mount site (Transform3D + axes, static)
+    site/road/sensor_true               the true sensor pose R_road_sensor (axes); its child `scan` holds the
+                                        raw scan in the sensor frame, by class and by intensity
+    site/road/sensor_est                the estimated pose R̂ (axes)
+    site/road/calibrated                the scan mapped by R̂ into the road frame
+    site/road/calib/...                 calibrator diagnostics (ground inliers, tracks, trajectories)
+    site/vehicles                       truth boxes with SUMO ids
+    plots/{roll,pitch,yaw}/{est,true}, plots/err_deg, plots/vehicles_fitted   time series
+
+Timelines: `frame` (sequence) and `sim_time` (seconds). `NullRecorder` does nothing, so the loop never
+asks whether recording is on.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any, Protocol
+
+import numpy as np
+
+from sim.world import (
+    LABEL_CLUTTER,
+    LABEL_ROAD,
+    LABEL_TERRAIN,
+    LABEL_VEHICLE,
+    RoadFrame,
+    StaticScene,
+    VehicleStates,
+)
+
+CLASS_NAMES = {LABEL_ROAD: "road", LABEL_TERRAIN: "terrain", LABEL_CLUTTER: "clutter", LABEL_VEHICLE: "vehicle"}
+CLASS_COLORS = {LABEL_ROAD: (120, 120, 130), LABEL_TERRAIN: (110, 150, 80), LABEL_CLUTTER: (230, 150, 40),
+                LABEL_VEHICLE: (60, 140, 255)}
+TRUE_COLOR, EST_COLOR = (40, 200, 40), (230, 60, 200)
+ANGLES = ("roll", "pitch", "yaw")
+
+
+class Recorder(Protocol):
+    def static_scene(self, scene: StaticScene, site: Any) -> None: ...
+    def frame(self, index: int, sim_time_s: float) -> None: ...
+    def vehicles(self, states: VehicleStates, origin_world: np.ndarray) -> None: ...
+    def scan(self, points_sensor: np.ndarray, label: np.ndarray, intensity: np.ndarray) -> None: ...
+    def truth(self, R_road_sensor: np.ndarray, rpy_deg: tuple[float, float, float]) -> None: ...
+    def estimate(self, est: Any, points_sensor: np.ndarray | None) -> None: ...
+    def close(self) -> None: ...
+
+
+class NullRecorder:
+    """Recording off: every call is a no-op."""
+
+    def static_scene(self, scene, site) -> None: ...
+    def frame(self, index, sim_time_s) -> None: ...
+    def vehicles(self, states, origin_world) -> None: ...
+    def scan(self, points_sensor, label, intensity) -> None: ...
+    def truth(self, R_road_sensor, rpy_deg) -> None: ...
+    def estimate(self, est, points_sensor) -> None: ...
+    def close(self) -> None: ...
+
+
+def _quaternions_xyzw(heading_rad: np.ndarray, slope_rad: np.ndarray) -> np.ndarray:
+    """(n, 4) quaternions (x, y, z, w) of R_world_vehicle = Rz(heading) Ry(-slope)."""
+    from scipy.spatial.transform import Rotation
+
+    return Rotation.from_euler("ZY", np.stack([heading_rad, -slope_rad], axis=1)).as_quat()
+
+
+def blueprint():
+    """The layout a recording opens on: the 3D site view beside the angle and error time series."""
+    import rerun.blueprint as rrb
+
+    series = [rrb.TimeSeriesView(origin=f"plots/{a}", name=f"{a} (deg): estimated vs true") for a in ANGLES]
+    return rrb.Blueprint(
+        rrb.Horizontal(
+            rrb.Spatial3DView(
+                origin="site", name="site",
+                overrides={"site/road/sensor_true/scan/by_intensity": rrb.EntityBehavior(visible=False)}),
+            rrb.Vertical(
+                *series,
+                rrb.TimeSeriesView(origin="plots/err_deg", name="error (deg, geodesic)"),
+                rrb.TimeSeriesView(origin="plots/vehicles_fitted", name="vehicles fitted"),
+            ),
+            column_shares=[3, 2],
+        ),
+        collapse_panels=True,
+    )
+
+
+class RerunRecorder:
+    """Writes a rerun recording to `path` as the run goes (a crash or Ctrl-C leaves a readable file)."""
+
+    def __init__(self, path: Path, recording_id: str, *, every_n_frames: int = 1) -> None:
+        import rerun as rr
+
+        self.rr = rr
+        self.rec = rr.RecordingStream("roadcal", recording_id=recording_id, send_properties=False)
+        self.rec.save(str(path), default_blueprint=blueprint())
+        self.every_n_frames = every_n_frames
+        self._frame_index = 0
+        self.rec.log("site", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
+        self.rec.log("site", rr.AnnotationContext(
+            [(cid, CLASS_NAMES[cid], CLASS_COLORS[cid]) for cid in CLASS_NAMES]), static=True)
+        for a in ANGLES:
+            self.rec.log(f"plots/{a}/est", rr.SeriesLines(colors=[EST_COLOR], names=[f"{a} est"]), static=True)
+            self.rec.log(f"plots/{a}/true", rr.SeriesLines(colors=[TRUE_COLOR], names=[f"{a} true"]), static=True)
+
+    # -- static ---------------------------------------------------------------------------------------
+    def static_scene(self, scene: StaticScene, site: Any) -> None:
+        """The scene meshes (site frame) and the road frame at the mount site, once."""
+        rr = self.rr
+        origin = site.sensor_origin_world
+        for label, name in ((LABEL_ROAD, "road"), (LABEL_TERRAIN, "terrain"), (LABEL_CLUTTER, "clutter")):
+            faces = scene.faces[scene.face_label == label]
+            if len(faces) == 0:
+                continue
+            used, inverse = np.unique(faces, return_inverse=True)
+            vertices = (scene.vertices_world[used] - origin).astype(np.float32)
+            self.rec.log(f"site/scene/{name}", rr.Mesh3D(
+                vertex_positions=vertices, triangle_indices=inverse.reshape(-1, 3).astype(np.uint32),
+                albedo_factor=CLASS_COLORS[label]), static=True)
+        road: RoadFrame = site.road_frame
+        self.rec.log("site/road", rr.Transform3D(translation=[0.0, 0.0, 0.0], mat3x3=road.R_world_road),
+                     rr.TransformAxes3D(4.0), static=True)
+
+    # -- per frame ------------------------------------------------------------------------------------
+    def frame(self, index: int, sim_time_s: float) -> None:
+        self._frame_index = index
+        self.rec.set_time("frame", sequence=index)
+        self.rec.set_time("sim_time", duration=sim_time_s)
+
+    @property
+    def _log_heavy(self) -> bool:
+        return self._frame_index % self.every_n_frames == 0
+
+    def vehicles(self, states: VehicleStates, origin_world: np.ndarray) -> None:
+        """Truth boxes (centre at half height), labelled with SUMO ids."""
+        rr = self.rr
+        if len(states) == 0:
+            self.rec.log("site/vehicles", rr.Clear(recursive=False))
+            return
+        up = np.stack([-np.cos(states.heading_rad) * np.sin(states.slope_rad),
+                       -np.sin(states.heading_rad) * np.sin(states.slope_rad), np.cos(states.slope_rad)], axis=1)
+        centres = states.centre_world - origin_world + up * (states.height_m / 2)[:, None]
+        half = np.stack([states.length_m, states.width_m, states.height_m], axis=1) / 2
+        self.rec.log("site/vehicles", rr.Boxes3D(
+            centers=centres.astype(np.float32), half_sizes=half.astype(np.float32),
+            quaternions=_quaternions_xyzw(states.heading_rad, states.slope_rad).astype(np.float32),
+            labels=[str(i) for i in states.ids], class_ids=np.full(len(states), LABEL_VEHICLE, np.uint16)))
+
+    def truth(self, R_road_sensor: np.ndarray, rpy_deg: tuple[float, float, float]) -> None:
+        rr = self.rr
+        self.rec.log("site/road/sensor_true", rr.Transform3D(mat3x3=R_road_sensor), rr.TransformAxes3D(2.0))
+        for a, v in zip(ANGLES, rpy_deg):
+            self.rec.log(f"plots/{a}/true", rr.Scalars(v))
+
+    def scan(self, points_sensor: np.ndarray, label: np.ndarray, intensity: np.ndarray) -> None:
+        """The raw scan in the sensor frame, by class (default) and by intensity (toggle in the viewer)."""
+        if not self._log_heavy:
+            return
+        rr = self.rr
+        self.rec.log("site/road/sensor_true/scan/by_class",
+                     rr.Points3D(points_sensor, class_ids=label.astype(np.uint16), radii=[-1.5]))
+        grey = (np.clip(intensity, 0.0, 1.0) ** 0.5 * 255).astype(np.uint8)
+        self.rec.log("site/road/sensor_true/scan/by_intensity",
+                     rr.Points3D(points_sensor, colors=np.stack([grey, grey, grey], axis=1), radii=[-1.5]))
+
+    def estimate(self, est: Any, points_sensor: np.ndarray | None) -> None:
+        """The calibrator's estimate: axes, calibrated cloud, diagnostics and the angle series."""
+        rr = self.rr
+        self.rec.log("plots/vehicles_fitted", rr.Scalars(float(est.vehicles_fitted)))
+        if not est.ready:
+            return
+        self.rec.log("site/road/sensor_est", rr.Transform3D(mat3x3=est.R), rr.TransformAxes3D(2.5))
+        for a in ANGLES:
+            self.rec.log(f"plots/{a}/est", rr.Scalars(float(getattr(est, f"{a}_deg"))))
+        if points_sensor is not None and self._log_heavy:
+            calibrated = (points_sensor @ np.asarray(est.R, dtype=np.float32).T).astype(np.float32)
+            self.rec.log("site/road/calibrated", rr.Points3D(calibrated, colors=[EST_COLOR], radii=[-1.0]))
+        self._diagnostics(getattr(est, "diagnostics", None))
+
+    def error(self, err_deg: float) -> None:
+        self.rec.log("plots/err_deg", self.rr.Scalars(err_deg))
+
+    def _diagnostics(self, diag: Any) -> None:
+        """Calibrator diagnostics, sensor frame → logged under the true sensor pose so they overlay the scan."""
+        if diag is None or not self._log_heavy:
+            return
+        rr = self.rr
+        base = "site/road/sensor_true/calib"
+        inliers = getattr(diag, "ground_inliers", None)
+        if inliers is not None and len(inliers):
+            self.rec.log(f"{base}/ground_inliers", rr.Points3D(inliers, colors=[(250, 250, 90)], radii=[-2.0]))
+        tracks = getattr(diag, "tracks", None)
+        if tracks is not None and len(tracks):
+            ids, positions = zip(*[(str(t[0]), t[1]) for t in tracks])
+            self.rec.log(f"{base}/tracks", rr.Points3D(np.asarray(positions, np.float32), labels=list(ids),
+                                                       colors=[(255, 80, 80)], radii=[0.4]))
+        trajectories = getattr(diag, "trajectories", None)
+        if trajectories:
+            self.rec.log(f"{base}/trajectories",
+                         rr.LineStrips3D([np.asarray(t, np.float32) for t in trajectories],
+                                         colors=[(255, 160, 160)], radii=[0.08]))
+
+    def close(self) -> None:
+        self.rec.flush()
+        self.rec.disconnect()

@@ -1,0 +1,195 @@
+"""The closed loop: simulate, scan, calibrate, score, record — one frame at a time.
+
+`run_scenario` builds the world once (network, mount site, scene, sensor, calibrator, recorder), then per
+LiDAR frame: SUMO steps until the frame's end, the LiDAR scans the revolution with vehicles at their firing
+times, the calibrator updates on the scan alone, the estimate is scored against that frame's truth, and the
+recorder logs. Ctrl-C or SIGTERM ends the loop early; what was written is flushed (`complete: false`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import signal
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from sim.config import Scenario, to_toml
+from sim.record import NullRecorder, RerunRecorder
+from sim.score import MetricsWriter, PositioningScore, converged_after_vehicles, frame_row
+
+
+@dataclass(frozen=True)
+class RunResult:
+    out_dir: Path
+    frames: int
+    interrupted: bool
+    summary: dict
+
+
+class _Terminated(Exception):
+    """SIGTERM, turned into an exception so the loop unwinds and flushes like on Ctrl-C."""
+
+
+def _raise_terminated(signum, frame):
+    raise _Terminated()
+
+
+def run_dir(scenario: Scenario, out_dir: Path | None) -> Path:
+    return Path(out_dir) if out_dir is not None else Path(scenario.output.dir.format(name=scenario.name))
+
+
+def seeds(seed: int) -> dict[str, np.random.Generator]:
+    """Independent generators per consumer from the one scenario seed (adding draws to one leaves the rest)."""
+    names = ("scene", "lidar")
+    children = np.random.SeedSequence(seed).spawn(len(names))
+    return {name: np.random.default_rng(child) for name, child in zip(names, children)}
+
+
+class Progress:
+    """A one-line progress bar on stderr, only when stderr is a terminal."""
+
+    def __init__(self, total: int, enabled: bool) -> None:
+        self.total, self.enabled = total, enabled and sys.stderr.isatty()
+        self.t0 = time.perf_counter()
+
+    def update(self, done: int, text: str) -> None:
+        if not self.enabled or (done % 5 and done != self.total):
+            return
+        width = 30
+        filled = int(width * done / max(self.total, 1))
+        rate = done / max(time.perf_counter() - self.t0, 1e-9)
+        sys.stderr.write(f"\r[{'#' * filled}{'.' * (width - filled)}] {done}/{self.total} frames "
+                         f"{rate:5.1f} fps  {text}   ")
+        sys.stderr.flush()
+
+    def close(self) -> None:
+        if self.enabled:
+            sys.stderr.write("\n")
+
+
+def run_scenario(scenario: Scenario, out_dir: Path | None = None, *, progress: bool = True) -> RunResult:
+    """Run `scenario` for its duration; writes scenario.toml, metrics.csv, summary.json, recording.rrd."""
+    # Heavy imports here: the CLI validates before paying for them.
+    from calib import Scan, make_calibrator
+    from sim.lidar import Lidar
+    from sim.mount import MountSchedule
+    from sim.network import build_network
+    from sim.pcd import write_pcd
+    from sim.scene import build_static_scene
+    from sim.sensors import get_sensor
+    from sim.site import mount_site
+    from sim.traffic import TrafficSim
+    from sim.vehicles import vehicle_templates
+
+    base_dir = Path(scenario.source).parent if scenario.source and not scenario.source.startswith("<") else None
+    spec = get_sensor(scenario.sensor.model, base_dir)
+    mount = MountSchedule(scenario.mount, scenario.events)
+    calibrator = make_calibrator(scenario.calibrator.name, **scenario.calibrator.params)
+
+    out = run_dir(scenario, out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "scenario.toml").write_text(to_toml(scenario), encoding="utf-8")
+    rng = seeds(scenario.seed)
+
+    # The world, built once.
+    network = build_network(scenario)
+    site = mount_site(network, scenario.mount)
+    scene = build_static_scene(network.net_path, scenario.road.environment, rng["scene"],
+                               focus_world=site.sensor_origin_world)
+    lidar = Lidar(spec, scenario.sensor, scene, vehicle_templates(), site.sensor_origin_world,
+                  site.road_frame.R_world_road, rng["lidar"])
+    recorder = (RerunRecorder(out / "recording.rrd", f"{scenario.name}-{scenario.seed}",
+                              every_n_frames=scenario.output.rrd_every_n_frames)
+                if scenario.output.rrd else NullRecorder())
+    recorder.static_scene(scene, site)
+    if scenario.output.export_frames:
+        (out / "frames").mkdir(exist_ok=True)
+
+    frame_period_s = 1.0 / scenario.sensor.rate_hz
+    n_frames = math.floor(scenario.duration_s * scenario.sensor.rate_hz + 1e-9)
+    metrics = MetricsWriter(out / "metrics.csv")
+    positioning = PositioningScore()
+    rows: list[dict] = []
+    bar = Progress(n_frames, progress)
+    interrupted = False
+    previous_sigterm = signal.signal(signal.SIGTERM, _raise_terminated)
+    wall_t0 = time.perf_counter()
+    try:
+        with TrafficSim(scenario, network, seed=scenario.seed) as traffic:
+            t_start_s = traffic.time_s
+            before = after = traffic.states()
+            for frame in range(n_frames):
+                t_run_s = frame * frame_period_s
+                stamp_s = t_start_s + t_run_s
+                # simulate: SUMO steps until the revolution's end is bracketed by two snapshots
+                while after.time_s < stamp_s + frame_period_s - 1e-9:
+                    before, after = after, traffic.step()
+                # scan: the mis-mount of this frame, vehicles placed at each firing time
+                R_true = mount.R_road_sensor(t_run_s)
+                true_rpy = mount.rpy_deg(t_run_s)
+                scan = lidar.scan(stamp_s, R_true, before, after)
+                # calibrate: the calibrator sees the scan only (the oracle mode also gets instance labels)
+                est = calibrator.update(Scan(points=scan.points_sensor, time=scan.time_s, stamp=t_run_s,
+                                             ring=scan.ring,
+                                             instance=scan.instance if calibrator.oracle else None))
+                # score
+                row = frame_row(frame, t_run_s, est, R_true, true_rpy)
+                metrics.write(row)
+                rows.append(row)
+                if est.ready:
+                    positioning.add(scan.points_sensor, scan.instance, R_true, np.asarray(est.R))
+                # record
+                recorder.frame(frame, t_run_s)
+                recorder.vehicles(after, site.sensor_origin_world)
+                recorder.truth(R_true, true_rpy)
+                recorder.scan(scan.points_sensor, scan.label, scan.intensity)
+                recorder.estimate(est, scan.points_sensor)
+                if row["err_deg"] is not None:
+                    recorder.error(row["err_deg"])
+                if scenario.output.export_frames:
+                    write_pcd(out / "frames" / f"{frame:06d}.pcd", scan)
+                bar.update(frame + 1, f"vehicles fitted {row['vehicles_fitted']}"
+                           + (f"  err {row['err_deg']:.3f} deg" if row["err_deg"] is not None else ""))
+    except (KeyboardInterrupt, _Terminated):
+        interrupted = True
+    finally:
+        signal.signal(signal.SIGTERM, previous_sigterm)
+        bar.close()
+        metrics.close()
+        recorder.close()
+        summary = _summary(scenario, rows, positioning, time.perf_counter() - wall_t0, complete=not interrupted,
+                           oracle=calibrator.oracle)
+        (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n", encoding="utf-8")
+    return RunResult(out_dir=out, frames=len(rows), interrupted=interrupted, summary=summary)
+
+
+def _summary(scenario: Scenario, rows: list[dict], positioning: PositioningScore, wall_s: float, *,
+             complete: bool, oracle: bool) -> dict:
+    sim_duration_s = len(rows) / scenario.sensor.rate_hz
+    last = rows[-1] if rows else None
+    final = None
+    if last is not None and last["ready"]:
+        final = {"est": {f"{a}_deg": last[f"est_{a}_deg"] for a in ("roll", "pitch", "yaw")},
+                 "true": {f"{a}_deg": last[f"true_{a}_deg"] for a in ("roll", "pitch", "yaw")},
+                 "err_deg": last["err_deg"]}
+    return {
+        "name": scenario.name,
+        "seed": scenario.seed,
+        "calibrator": scenario.calibrator.name + (" (ORACLE: true detections given)" if oracle else ""),
+        "frames": len(rows),
+        "sim_duration_s": sim_duration_s,
+        "wall_s": round(wall_s, 3),
+        "realtime_factor": round(sim_duration_s / wall_s, 3) if wall_s > 0 else None,
+        "vehicles_fitted": last["vehicles_fitted"] if last else 0,
+        "complete": complete,
+        "final": final,
+        "converged_after_vehicles": converged_after_vehicles(rows),
+        "positioning": positioning.summary(),
+        "events": [dataclasses.asdict(e) for e in scenario.events],
+    }

@@ -1,0 +1,113 @@
+"""Scoring a calibrator against exact truth, per frame and over a run (DESIGN.md `metrics.csv`, `summary.json`).
+
+Positioning error is what the calibration is for: a vehicle's observed points mapped into the road frame
+with the estimate R̂ (calibrated) or with the identity (uncalibrated: the sensor assumed perfectly mounted)
+are compared with the same points mapped by the true R_road_sensor. Using the same points isolates the
+angle error from what the sensor can see of a vehicle.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from sim.frames import geodesic_deg
+
+METRICS_COLUMNS = ("frame", "sim_time_s", "vehicles_fitted", "ready", "est_roll_deg", "est_pitch_deg",
+                   "est_yaw_deg", "true_roll_deg", "true_pitch_deg", "true_yaw_deg", "err_deg",
+                   "err_roll_deg", "err_pitch_deg", "err_yaw_deg")
+CONVERGED_DEG = 0.1  # DESIGN.md: converged once err stays at or below 0.1 degrees
+MIN_POINTS_PER_VEHICLE = 20  # fewer points give a centroid too noisy to score positioning
+
+
+def _fmt(x: float | None) -> str:
+    return "" if x is None else f"{x:.6f}"
+
+
+@dataclass
+class MetricsWriter:
+    """Appends one row per frame to metrics.csv and flushes it, so an interrupted run keeps its rows."""
+
+    path: Path
+    _file: io.TextIOWrapper = field(init=False)
+
+    def __post_init__(self) -> None:
+        self._file = open(self.path, "w", newline="", encoding="utf-8")  # noqa: SIM115 (held open, flushed per row)
+        self._csv = csv.writer(self._file, lineterminator="\n")
+        self._csv.writerow(METRICS_COLUMNS)
+
+    def write(self, row: dict) -> None:
+        self._csv.writerow([row["frame"], _fmt(row["sim_time_s"]), row["vehicles_fitted"], int(row["ready"]),
+                            *(_fmt(row[c]) for c in METRICS_COLUMNS[4:])])
+        self._file.flush()
+
+    def close(self) -> None:
+        self._file.close()
+
+
+def frame_row(frame: int, sim_time_s: float, est, R_true: np.ndarray, true_rpy: tuple) -> dict:
+    """One metrics row: estimate against truth (est columns empty until the first ready estimate)."""
+    row = {"frame": frame, "sim_time_s": sim_time_s, "vehicles_fitted": int(est.vehicles_fitted),
+           "ready": bool(est.ready), "true_roll_deg": true_rpy[0], "true_pitch_deg": true_rpy[1],
+           "true_yaw_deg": true_rpy[2]}
+    if est.ready:
+        est_rpy = (est.roll_deg, est.pitch_deg, est.yaw_deg)
+        row.update(est_roll_deg=est_rpy[0], est_pitch_deg=est_rpy[1], est_yaw_deg=est_rpy[2],
+                   err_deg=geodesic_deg(np.asarray(est.R), R_true),
+                   **{f"err_{a}_deg": e - t for a, e, t in zip(("roll", "pitch", "yaw"), est_rpy, true_rpy)})
+    else:
+        row.update({c: None for c in METRICS_COLUMNS[4:7] + METRICS_COLUMNS[10:]})
+    return row
+
+
+def converged_after_vehicles(rows: list[dict], threshold_deg: float = CONVERGED_DEG) -> int | None:
+    """Fewest fitted vehicles after which err_deg stays ≤ threshold to the end of the run (None if never)."""
+    if not rows or rows[-1]["err_deg"] is None or rows[-1]["err_deg"] > threshold_deg:
+        return None
+    converged = rows[-1]["vehicles_fitted"]
+    for row in reversed(rows):
+        if row["err_deg"] is None or row["err_deg"] > threshold_deg:
+            break
+        converged = row["vehicles_fitted"]
+    return int(converged)
+
+
+class PositioningScore:
+    """Running squared errors of vehicle positions in the road frame: longitudinal (X), lateral (Y), vertical (Z)."""
+
+    def __init__(self) -> None:
+        self.sq = {"calibrated": np.zeros(3), "uncalibrated": np.zeros(3)}
+        self.n = 0
+
+    def add(self, points_sensor: np.ndarray, instance: np.ndarray, R_true: np.ndarray, R_est: np.ndarray) -> None:
+        """points_sensor : (n, 3) float32; instance : (n,) int32, -1 static. Centroids per vehicle, sensor frame."""
+        keep = instance >= 0
+        if not keep.any():
+            return
+        inst, counts = np.unique(instance[keep], return_inverse=False, return_counts=True)
+        inst = inst[counts >= MIN_POINTS_PER_VEHICLE]
+        if len(inst) == 0:
+            return
+        index = np.searchsorted(inst, instance[keep])
+        valid = (index < len(inst)) & (inst[np.minimum(index, len(inst) - 1)] == instance[keep])
+        sums = np.zeros((len(inst), 3))
+        np.add.at(sums, index[valid], points_sensor[keep][valid].astype(np.float64))
+        centroids = sums / np.bincount(index[valid], minlength=len(inst))[:, None]
+        truth = centroids @ R_true.T
+        self.sq["calibrated"] += ((centroids @ R_est.T - truth) ** 2).sum(axis=0)
+        self.sq["uncalibrated"] += ((centroids - truth) ** 2).sum(axis=0)
+        self.n += len(inst)
+
+    def summary(self) -> dict:
+        if self.n == 0:
+            return {"vehicle_observations": 0}
+        out: dict = {"vehicle_observations": self.n}
+        for key, sq in self.sq.items():
+            rmse = np.sqrt(sq / self.n)
+            out[key] = {"longitudinal_rmse_m": round(float(rmse[0]), 6), "lateral_rmse_m": round(float(rmse[1]), 6),
+                        "vertical_rmse_m": round(float(rmse[2]), 6)}
+        return out

@@ -1,0 +1,144 @@
+"""The `roadcal` command line: parse, validate, call the library (heavy imports after validation).
+
+Exit codes (DESIGN.md): 0 done, 1 internal failure, 2 bad input, 130 interrupted (outputs flushed).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+EXIT_OK, EXIT_FAILURE, EXIT_BAD_INPUT, EXIT_INTERRUPTED = 0, 1, 2, 130
+BENCHES = ("raycast", "calib", "loop")
+
+
+def catalogue_dir() -> Path:
+    """The scenario catalogue: scenarios/ beside the packages (editable install / source tree)."""
+    return Path(__file__).resolve().parent.parent / "scenarios"
+
+
+def find_scenario(name_or_path: str | None) -> Path:
+    """A path to a TOML file, or a catalogue name ("arc" → scenarios/arc.toml); default: straight."""
+    if name_or_path is None:
+        return catalogue_dir() / "straight.toml"
+    path = Path(name_or_path)
+    if path.suffix == ".toml" or path.exists():
+        return path
+    return catalogue_dir() / f"{name_or_path}.toml"
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="roadcal", description=__doc__.splitlines()[0])
+    sub = p.add_subparsers(dest="command", metavar="COMMAND")
+    run = sub.add_parser("run", help="run a scenario (default: the catalogue's straight.toml)")
+    run.add_argument("scenario", nargs="?", help="a scenario TOML file or a catalogue name")
+    run.add_argument("--out", type=Path, help="run folder (default: the scenario's output.dir)")
+    run.add_argument("--seed", type=int, help="override the scenario's seed")
+    run.add_argument("--duration", type=float, help="override duration_s (simulated seconds)")
+    run.add_argument("--no-rrd", action="store_true", help="do not write recording.rrd")
+    run.add_argument("--export-frames", action="store_true", help="write frames/NNNNNN.pcd")
+    run.add_argument("--quiet", action="store_true", help="no progress bar")
+    sub.add_parser("scenarios", help="list the scenario catalogue")
+    sub.add_parser("sensors", help="list the sensor catalogue")
+    rep = sub.add_parser("report", help="write convergence.png and print the table of a run")
+    rep.add_argument("run_dir", type=Path)
+    view = sub.add_parser("view", help="open a recording in the rerun viewer")
+    view.add_argument("target", type=Path, help="a run folder or a .rrd file")
+    bench = sub.add_parser("bench", help="benchmarks, as ratios against a baseline measured in the same run")
+    bench.add_argument("name", choices=BENCHES)
+    bench.add_argument("rest", nargs=argparse.REMAINDER, help="options of the benchmark (e.g. --json)")
+    return p
+
+
+def _cmd_run(args: argparse.Namespace) -> int:
+    from sim.config import load_scenario, with_overrides
+
+    scenario = load_scenario(find_scenario(args.scenario))
+    overrides = {}
+    if args.seed is not None:
+        overrides["seed"] = args.seed
+    if args.duration is not None:
+        overrides["duration_s"] = args.duration
+    if args.no_rrd:
+        overrides["output.rrd"] = False
+    if args.export_frames:
+        overrides["output.export_frames"] = True
+    if overrides:
+        scenario = with_overrides(scenario, **overrides)
+    from sim.run import run_scenario
+
+    result = run_scenario(scenario, out_dir=args.out, progress=not args.quiet)
+    return EXIT_INTERRUPTED if result.interrupted else EXIT_OK
+
+
+def _cmd_scenarios(_: argparse.Namespace) -> int:
+    from sim.config import load_scenario
+
+    for path in sorted(catalogue_dir().glob("*.toml")):
+        s = load_scenario(path)
+        print(f"{path.stem:<18} {s.description}")
+    return EXIT_OK
+
+
+def _cmd_sensors(_: argparse.Namespace) -> int:
+    from sim.sensors import describe_catalogue
+
+    print(describe_catalogue())
+    return EXIT_OK
+
+
+def _cmd_report(args: argparse.Namespace) -> int:
+    from tools.report import report
+
+    print(report(args.run_dir))
+    return EXIT_OK
+
+
+def _cmd_view(args: argparse.Namespace) -> int:
+    import shutil
+    import subprocess
+
+    from sim.errors import ScenarioError
+
+    target = args.target / "recording.rrd" if args.target.is_dir() else args.target
+    if not target.is_file():
+        raise ScenarioError(f"no recording at {target}")
+    viewer = shutil.which("rerun")
+    cmd = [viewer, str(target)] if viewer else [sys.executable, "-m", "rerun", str(target)]
+    return subprocess.call(cmd)
+
+
+def _cmd_bench(args: argparse.Namespace) -> int:
+    import importlib
+
+    module = importlib.import_module(f"tools.bench_{args.name}")
+    return module.main(args.rest)
+
+
+COMMANDS = {"run": _cmd_run, "scenarios": _cmd_scenarios, "sensors": _cmd_sensors, "report": _cmd_report,
+            "view": _cmd_view, "bench": _cmd_bench}
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
+    if args.command is None:
+        args = _parser().parse_args(["run", *(argv or [])])
+    from sim.errors import ScenarioError
+
+    try:
+        from calib import CalibConfigError
+    except ImportError:  # calib not built yet in this tree
+        CalibConfigError = ScenarioError
+    try:
+        return COMMANDS[args.command](args)
+    except (ScenarioError, CalibConfigError) as exc:
+        print(f"roadcal: error: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    except KeyboardInterrupt:
+        print("roadcal: interrupted", file=sys.stderr)
+        return EXIT_INTERRUPTED
+
+
+if __name__ == "__main__":
+    sys.exit(main())
