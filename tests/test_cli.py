@@ -1,0 +1,54 @@
+"""The CLI entry point: bad input gives one line on stderr and exit 2, nothing written."""
+
+import subprocess
+import sys
+
+import pytest
+
+from tools.cli import EXIT_BAD_INPUT, main
+
+
+def _scenario(tmp_path, body: str):
+    path = tmp_path / "s.toml"
+    path.write_text('name = "s"\nduration_s = 1.0\n' + body)
+    return path
+
+
+@pytest.mark.parametrize(("body", "expected"), [
+    ("[road]\nlenght_m = 3\n", "unknown key 'road.lenght_m'; did you mean 'road.length_m'?"),
+    ("[mount]\nroll_deg = 50\n", "mount.roll_deg = 50 is not allowed; expected (-45, 45]"),
+    ("[mount]\nyaw_deg = -91\n", "mount.yaw_deg = -91 is not allowed; expected (-90, 90]"),
+    ("[sensor]\nrate_hz = -1\n", "sensor.rate_hz = -1 is not allowed; expected (0, 100]"),
+    ("[sensor]\nrange_noise_m = -0.01\n", "sensor.range_noise_m = -0.01 is not allowed; expected [0, 1]"),
+])
+def test_bad_scenario_exits_2_with_one_line(tmp_path, capsys, body, expected):
+    out_dir = tmp_path / "out"
+    assert main(["run", str(_scenario(tmp_path, body)), "--out", str(out_dir)]) == EXIT_BAD_INPUT
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and expected in err and err.startswith("roadcal: error: ")
+    assert not out_dir.exists()
+
+
+def test_missing_scenario_file_names_the_path(tmp_path, capsys):
+    assert main(["run", str(tmp_path / "missing.toml")]) == EXIT_BAD_INPUT
+    assert f"scenario file not found: {tmp_path / 'missing.toml'}" in capsys.readouterr().err
+
+
+def test_bad_override_from_the_command_line(tmp_path, capsys):
+    assert main(["run", str(_scenario(tmp_path, "")), "--duration", "-3"]) == EXIT_BAD_INPUT
+    assert "duration_s = -3.0 is not allowed" in capsys.readouterr().err
+
+
+def test_console_script_exit_code_and_no_traceback(tmp_path):
+    proc = subprocess.run([sys.executable, "-m", "tools.cli", "run", str(_scenario(tmp_path, "bogus = 1\n"))],
+                          capture_output=True, text=True, timeout=60)
+    assert proc.returncode == EXIT_BAD_INPUT
+    assert "Traceback" not in proc.stderr and proc.stderr.count("\n") == 1
+    assert "unknown key 'bogus'" in proc.stderr
+
+
+def test_scenarios_lists_the_catalogue(capsys):
+    assert main(["scenarios"]) == 0
+    out = capsys.readouterr().out
+    for name in ("straight", "arc", "s_curve", "grade", "two_way", "bremen_highway"):
+        assert name in out

@@ -1,0 +1,76 @@
+"""Scenario files: strict validation with one-line errors, defaults, resolved-file round trip."""
+
+import tomllib
+from pathlib import Path
+
+import pytest
+
+from sim.config import Scenario, ScenarioError, load_scenario, parse_scenario, to_toml, with_overrides
+from tools.cli import catalogue_dir
+
+
+def test_defaults_fill_every_section():
+    s = parse_scenario({"name": "x"})
+    assert s.road.kind == "straight" and s.sensor.model == "ouster-os1-64" and s.mount.height_m == 6.0
+    assert s.events == () and s.calibrator.name == "wen2023"
+
+
+def test_resolved_toml_round_trips_exactly():
+    s = parse_scenario({"name": "x", "mount": {"yaw_deg": 6}, "calibrator": {"name": "wen2023", "k": 3},
+                        "events": [{"at_s": 5.0, "droll_deg": 1.5}]}, "f.toml")
+    again = parse_scenario(tomllib.loads(to_toml(s)), "f.toml")
+    assert again == s
+    assert again.calibrator.params == {"k": 3}
+
+
+@pytest.mark.parametrize("path", sorted(catalogue_dir().glob("*.toml")), ids=lambda p: p.stem)
+def test_catalogue_scenarios_load(path: Path):
+    s = load_scenario(path)
+    assert isinstance(s, Scenario) and s.name == path.stem and s.description
+
+
+@pytest.mark.parametrize(("data", "message"), [
+    ({"name": "x", "rodd": {}}, "f.toml: unknown key 'rodd'; did you mean 'road'?"),
+    ({"name": "x", "road": {"lenght_m": 3}}, "f.toml: unknown key 'road.lenght_m'; did you mean 'road.length_m'?"),
+    ({"name": "x", "mount": {"yaw_deg": 95}}, "f.toml: mount.yaw_deg = 95 is not allowed; expected (-90, 90]"),
+    ({"name": "x", "sensor": {"rate_hz": 0}}, "f.toml: sensor.rate_hz = 0 is not allowed; expected (0, 100]"),
+    ({"name": "x", "sensor": {"range_noise_m": -0.1}},
+     "f.toml: sensor.range_noise_m = -0.1 is not allowed; expected [0, 1]"),
+    ({"name": "x", "road": {"lanes": 2.5}}, "f.toml: road.lanes = 2.5 is not allowed; expected an integer [1, 8]"),
+    ({"name": "x", "road": {"kind": "spiral"}},
+     "f.toml: road.kind = 'spiral' is not allowed; expected one of straight | arc | s_curve | net | opendrive"),
+    ({"name": "x", "output": {"rrd": "yes"}}, "f.toml: output.rrd = 'yes' is not allowed; expected true or false"),
+    ({"name": "x", "traffic": {"vtype_mix": {"car": 1.0}}},
+     "f.toml: traffic.vtype_mix.car is not a vehicle type; allowed: passenger, truck, bus, motorcycle"),
+    ({"name": "x", "road": {"kind": "net"}}, "f.toml: road.path is required when road.kind = 'net'"),
+    ({"name": "x", "duration_s": 10, "events": [{"at_s": 20}]},
+     "f.toml: events[0].at_s = 20.0 is not allowed; expected a time within the run [0, 10]"),
+    ({"name": "x", "events": [{"at_s": 1, "dyaw": 2}]},
+     "f.toml: unknown key 'events[0].dyaw'; did you mean 'events[0].dyaw_deg'?"),
+    ({}, "f.toml: missing required key 'name'"),
+])
+def test_bad_values_give_one_line_naming_key_value_and_allowed(data, message):
+    with pytest.raises(ScenarioError) as err:
+        parse_scenario(data, "f.toml")
+    assert str(err.value) == message
+    assert "\n" not in str(err.value)
+
+
+def test_missing_file_names_the_path(tmp_path):
+    with pytest.raises(ScenarioError, match=f"scenario file not found: {tmp_path / 'nope.toml'}"):
+        load_scenario(tmp_path / "nope.toml")
+
+
+def test_invalid_toml_is_one_line(tmp_path):
+    bad = tmp_path / "bad.toml"
+    bad.write_text("name = \n")
+    with pytest.raises(ScenarioError) as err:
+        load_scenario(bad)
+    assert str(err.value).startswith(f"{bad}: not valid TOML") and "\n" not in str(err.value)
+
+
+def test_overrides_are_validated_like_the_file():
+    s = parse_scenario({"name": "x"}, "f.toml")
+    assert with_overrides(s, **{"mount.yaw_deg": 3.0}).mount.yaw_deg == 3.0
+    with pytest.raises(ScenarioError, match="duration_s = -1"):
+        with_overrides(s, duration_s=-1)
