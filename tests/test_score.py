@@ -1,0 +1,59 @@
+"""Scoring: geodesic error, vehicles to converge, positioning against the true mount."""
+
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from sim.frames import R_from_rpy_deg, geodesic_deg
+from sim.score import PositioningScore, converged_after_vehicles, frame_row
+
+
+def _est(rpy, n, ready=True):
+    return SimpleNamespace(ready=ready, R=R_from_rpy_deg(*rpy), roll_deg=rpy[0], pitch_deg=rpy[1], yaw_deg=rpy[2],
+                           vehicles_fitted=n)
+
+
+def test_frame_row_errors_against_truth():
+    R_true = R_from_rpy_deg(4, 10, 6)
+    row = frame_row(3, 0.3, _est((4.0, 10.0, 6.5), 2), R_true, (4.0, 10.0, 6.0))
+    # a pure yaw difference of 0.5 deg about the same Z axis is a 0.5 deg geodesic error
+    assert row["err_deg"] == pytest.approx(0.5, abs=1e-9)
+    assert row["err_yaw_deg"] == pytest.approx(0.5) and row["err_roll_deg"] == pytest.approx(0.0)
+    empty = frame_row(0, 0.0, _est((0, 0, 0), 0, ready=False), R_true, (4.0, 10.0, 6.0))
+    assert empty["err_deg"] is None and empty["est_yaw_deg"] is None and empty["true_pitch_deg"] == 10.0
+
+
+def test_geodesic_is_the_rotation_angle():
+    assert geodesic_deg(np.eye(3), R_from_rpy_deg(0.3, 0, 0)) == pytest.approx(0.3, abs=1e-9)
+    assert geodesic_deg(R_from_rpy_deg(4, 10, 6), R_from_rpy_deg(4, 10, 6)) == pytest.approx(0.0, abs=1e-6)
+
+
+def _rows(errs_by_vehicles):
+    return [{"vehicles_fitted": n, "err_deg": e} for n, e in errs_by_vehicles]
+
+
+def test_converged_after_is_the_last_entry_into_the_band():
+    rows = _rows([(0, None), (1, 0.5), (2, 0.09), (3, 0.2), (4, 0.08), (5, 0.05), (5, 0.04)])
+    assert converged_after_vehicles(rows) == 4
+    assert converged_after_vehicles(_rows([(1, 0.05), (2, 0.3)])) is None
+    assert converged_after_vehicles(_rows([(0, None)])) is None
+
+
+def test_positioning_rmse_is_zero_with_the_true_rotation_and_grows_with_error():
+    rng = np.random.default_rng(0)
+    points = rng.uniform(-40, 40, size=(300, 3)).astype(np.float32)
+    instance = np.repeat(np.arange(3), 100).astype(np.int32)
+    R_true = R_from_rpy_deg(4, 10, 6)
+    exact, off = PositioningScore(), PositioningScore()
+    exact.add(points, instance, R_true, R_true)
+    off.add(points, instance, R_true, R_from_rpy_deg(4, 10, 7))
+    assert exact.summary()["calibrated"]["lateral_rmse_m"] == pytest.approx(0.0, abs=1e-6)
+    s = off.summary()
+    assert 0 < s["calibrated"]["lateral_rmse_m"] < s["uncalibrated"]["lateral_rmse_m"]
+    # 1 deg of yaw moves a point at distance d by ~d * 0.01745 horizontally
+    centroids = np.array([points[instance == i].mean(axis=0) for i in range(3)]) @ R_true.T
+    horiz = np.hypot(centroids[:, 0], centroids[:, 1])
+    expected = np.sqrt(np.mean((horiz * np.radians(1.0)) ** 2))
+    total = np.hypot(s["calibrated"]["lateral_rmse_m"], s["calibrated"]["longitudinal_rmse_m"])
+    assert total == pytest.approx(expected, rel=1e-3)
