@@ -50,6 +50,7 @@ class RoadConfig:
     path: str = ""  # net/opendrive: relative to the scenario file, or "sumo:tools/..."
     reference_edge: str = ""  # net/opendrive: edge whose lanes define the road frame and the station
     reference_lane: int = num(0, 0, 16)  # lane index on the reference edge (0 = rightmost, SUMO's order)
+    approach_m: float = num(150.0, 0.0, 5000.0)  # arc, s_curve: straight approach and exit; net: lead-in
     environment: EnvironmentConfig = field(default_factory=EnvironmentConfig)
 
 
