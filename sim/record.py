@@ -48,6 +48,7 @@ class Recorder(Protocol):
     def scan(self, points_sensor: np.ndarray, label: np.ndarray, intensity: np.ndarray) -> None: ...
     def truth(self, R_road_sensor: np.ndarray, rpy_deg: tuple[float, float, float]) -> None: ...
     def estimate(self, est: Any, points_sensor: np.ndarray | None) -> None: ...
+    def error(self, err_deg: float) -> None: ...
     def close(self) -> None: ...
 
 
@@ -60,6 +61,7 @@ class NullRecorder:
     def scan(self, points_sensor, label, intensity) -> None: ...
     def truth(self, R_road_sensor, rpy_deg) -> None: ...
     def estimate(self, est, points_sensor) -> None: ...
+    def error(self, err_deg) -> None: ...
     def close(self) -> None: ...
 
 
@@ -209,3 +211,22 @@ class RerunRecorder:
     def close(self) -> None:
         self.rec.flush()
         self.rec.disconnect()
+
+
+def read_recording(path: Path) -> tuple[dict[str, dict[str, int]], int]:
+    """Read a .rrd back: {entity path: {"static": rows, "temporal": rows}} and the number of blueprints in it."""
+    from rerun.chunk import RrdReader
+
+    reader = RrdReader(str(path))
+    entities: dict[str, dict[str, int]] = {}
+    for chunk in reader.store().stream():
+        counts = entities.setdefault(chunk.entity_path, {"static": 0, "temporal": 0})
+        counts["static" if chunk.is_static else "temporal"] += chunk.num_rows
+    return entities, len(reader.blueprints())
+
+
+BLUEPRINT_ENTITIES = ("/site/road", "/site/road/sensor_true", "/site/road/sensor_true/scan/by_class",
+                      "/site/road/sensor_true/scan/by_intensity", "/site/road/sensor_est", "/site/road/calibrated",
+                      "/site/vehicles", "/plots/roll/est", "/plots/roll/true", "/plots/pitch/est",
+                      "/plots/pitch/true", "/plots/yaw/est", "/plots/yaw/true", "/plots/err_deg",
+                      "/plots/vehicles_fitted")
