@@ -12,7 +12,6 @@ import numpy as np
 from sim.config import EventConfig, MountConfig
 from sim.errors import ScenarioError
 from sim.frames import R_from_rpy_deg
-from sim.world import RoadFrame
 
 # The ambiguity limits of DESIGN.md: |roll|, |pitch| < 45 deg, |yaw| < 90 deg.
 _LIMITS_DEG = {"roll_deg": 45.0, "pitch_deg": 45.0, "yaw_deg": 90.0}
@@ -59,9 +58,3 @@ class MountSchedule:
         roll, pitch, yaw = self.rpy_table_deg[self._piece(t_s)]
         return float(roll), float(pitch), float(yaw)
 
-
-def sensor_origin_world(road: RoadFrame, mount: MountConfig) -> np.ndarray:
-    """(3,) float64, the sensor's optical centre in world coordinates, metres: `mount.offset_m` to the
-    right of the reference lane centre (−Y of the road frame) and `mount.height_m` along the road normal."""
-    offset_road = np.array([0.0, -mount.offset_m, mount.height_m])
-    return np.asarray(road.origin_world, dtype=np.float64) + np.asarray(road.R_world_road) @ offset_road

@@ -8,8 +8,7 @@ import pytest
 from sim.config import EventConfig, MountConfig
 from sim.errors import ScenarioError
 from sim.frames import R_from_rpy_deg, rpy_deg_from_R
-from sim.mount import MountSchedule, sensor_origin_world
-from sim.world import RoadFrame
+from sim.mount import MountSchedule
 
 
 def test_angles_before_and_after_bumps():
@@ -42,12 +41,3 @@ def test_bump_beyond_the_limit_names_the_event():
     with pytest.raises(ScenarioError, match=r"events\[0\].*mount.yaw_deg to -91.*\(-90, 90\)"):
         MountSchedule(MountConfig(yaw_deg=-80.0), (EventConfig(at_s=0.0, dyaw_deg=-11.0),))
 
-
-def test_sensor_origin_is_offset_right_and_up():
-    # road heading north (world +y) with a 5 % grade: X = (0, cos, sin), Z = normal, Y = left = -x east
-    g = np.arctan(0.05)
-    X = np.array([0.0, np.cos(g), np.sin(g)])
-    Z = np.array([0.0, -np.sin(g), np.cos(g)])
-    road = RoadFrame(origin_world=np.array([100.0, 200.0, 10.0]), R_world_road=np.column_stack([X, np.cross(Z, X), Z]))
-    p = sensor_origin_world(road, MountConfig(offset_m=6.0, height_m=5.0))
-    np.testing.assert_allclose(p, road.origin_world + 6.0 * np.array([1.0, 0.0, 0.0]) + 5.0 * Z, atol=1e-12)
