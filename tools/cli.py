@@ -82,9 +82,10 @@ def _cmd_scenarios(_: argparse.Namespace) -> int:
 
 
 def _cmd_sensors(_: argparse.Namespace) -> int:
-    from sim.sensors import describe_catalogue
+    from sim.sensors import describe, sensor_catalogue
 
-    print(describe_catalogue())
+    for spec in sensor_catalogue().values():
+        print(describe(spec))
     return EXIT_OK
 
 
