@@ -60,6 +60,8 @@ class TrafficConfig:
     vtype_mix: dict = field(default_factory=lambda: {"passenger": 0.8, "truck": 0.15, "motorcycle": 0.05})
     lane_change: Literal["none", "default", "aggressive"] = "default"
     routes: str = ""  # net/opendrive: SUMO routes file (also "sumo:..."); empty: flows on the reference edge
+    depart_lane: Literal["best", "random", "free"] = "best"  # SUMO departLane of the generated flows
+    warmup_s: float = num(-1.0, -1.0, 3600.0)  # [s] traffic run before t = 0; -1: auto (past the mount)
 
 
 @dataclass(frozen=True)
