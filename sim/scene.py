@@ -1,0 +1,339 @@
+"""The static scene a LiDAR looks at: road surface, terrain, clutter, as one labelled world-frame mesh.
+
+Road: one ribbon per SUMO lane (its 3-D centreline offset ±width/2 in the horizontal plane, z kept, so a
+straight graded lane is exactly planar) plus the junction polygons (ear-clipped), so merges and
+intersections have no holes. netconvert writes junction polygons at the node's z; their vertices take the
+z of the nearest lane instead, so a graded road stays one plane through its junctions.
+Terrain: a grid beside the road, `KERB_DROP_M` below the nearest road surface, out to `TERRAIN_WIDTH_M`;
+grid cells wholly under the road are dropped (no z-fighting: what remains under the road edge lies below it).
+Clutter (sim/clutter.py): poles, signs, trees, guard rails beside the road, seeded from the scenario's rng.
+OSM nets span kilometres: everything is clipped to `radius_m` around the sensor site `focus_world`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from sim.config import EnvironmentConfig
+from sim.world import LABEL_ROAD, LABEL_TERRAIN, StaticScene
+
+KERB_DROP_M = 0.08  # terrain below the road surface (a shoulder/kerb step; also keeps z-fighting away)
+TERRAIN_WIDTH_M = 50.0  # terrain reaches this far from the road footprint
+TERRAIN_CELL_M = 2.0  # terrain grid spacing (coarsened for very large areas, see _terrain)
+TERRAIN_MAX_VERTICES = 40_000  # the grid is coarsened beyond this (whole OSM nets, focus None)
+RIBBON_STEP_M = 10.0  # lane ribbons are subdivided to this length (exact on straight lanes: z is linear)
+SAMPLE_STEP_M = 0.5  # centreline sampling of the road surface look-up
+_Z_EXTRAPOLATE_M = 20.0  # road z is extrapolated along a lane's grade at most this far past its end
+
+
+@dataclass(frozen=True)
+class Lane:
+    """One SUMO lane. centre_world : (k, 3) float64 centreline, metres; width_m : float."""
+
+    lane_id: str
+    edge_id: str
+    index: int  # 0 = rightmost
+    internal: bool  # inside a junction
+    centre_world: np.ndarray
+    width_m: float
+
+
+def read_net(net_path: Path) -> tuple[list[Lane], list[np.ndarray]]:
+    """Lanes (internal ones included) and junction polygons ((m, 3) float64, world) of a SUMO .net.xml."""
+    import sumolib  # heavy import, only when a scene is built
+
+    net = sumolib.net.readNet(str(net_path), withInternal=True)
+    lanes: list[Lane] = []
+    for edge in sorted(net.getEdges(withInternal=True), key=lambda e: e.getID()):
+        if edge.getType().startswith("railway"):
+            continue
+        internal = edge.getFunction() == "internal"
+        for lane in edge.getLanes():
+            pts = _dedupe(np.asarray(lane.getShape3D(), dtype=np.float64))
+            if len(pts) >= 2:
+                lanes.append(Lane(lane.getID(), edge.getID(), lane.getIndex(), internal, pts,
+                                  float(lane.getWidth())))
+    junctions = []
+    for node in sorted(net.getNodes(), key=lambda n: n.getID()):
+        shape = node.getShape3D()
+        if shape and len(shape) >= 3:
+            junctions.append(np.asarray(shape, dtype=np.float64))
+    return lanes, junctions
+
+
+def _dedupe(pts: np.ndarray, eps_m: float = 1e-6) -> np.ndarray:
+    """Drop consecutive points closer than eps_m horizontally. pts : (k, 3)."""
+    keep = np.ones(len(pts), dtype=bool)
+    keep[1:] = np.hypot(*(np.diff(pts[:, :2], axis=0).T)) > eps_m
+    return pts[keep]
+
+
+def densify(pts: np.ndarray, max_step_m: float) -> np.ndarray:
+    """(k, 3) polyline → the same polyline with segments no longer than max_step_m (linear interpolation, so
+    straight pieces stay exactly straight and z stays linear along them)."""
+    seg = np.diff(pts, axis=0)
+    n_sub = np.maximum(1, np.ceil(np.hypot(seg[:, 0], seg[:, 1]) / max_step_m).astype(int))
+    start = np.repeat(pts[:-1], n_sub, axis=0)
+    frac = np.concatenate([np.arange(n) / n for n in n_sub])[:, None]
+    return np.vstack([start + frac * np.repeat(seg, n_sub, axis=0), pts[-1:]])
+
+
+def offset_polyline(pts: np.ndarray, offset_m: float | np.ndarray) -> np.ndarray:
+    """(k, 3) polyline offset to the left (negative: right) in the horizontal plane, z kept. Mitred joints
+    (clamped at 3× for hairpins). offset_m : scalar or (k,) metres."""
+    d = np.diff(pts[:, :2], axis=0)
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    n_seg = np.column_stack([-d[:, 1], d[:, 0]])  # left normal of each segment
+    n_prev = np.vstack([n_seg[:1], n_seg])
+    n_next = np.vstack([n_seg, n_seg[-1:]])
+    m = n_prev + n_next
+    m /= np.linalg.norm(m, axis=1, keepdims=True)
+    scale = 1.0 / np.clip(np.sum(m * n_prev, axis=1), 1.0 / 3.0, None)
+    out = pts.copy()
+    out[:, :2] += m * (scale * np.broadcast_to(offset_m, scale.shape))[:, None]
+    return out
+
+
+class RoadSurface:
+    """The road footprint as densified lane centrelines with a k-d tree, for horizontal queries.
+
+    `query(xy)` gives, per point, the signed horizontal distance to the road footprint (metres, < 0 inside
+    a lane) and the z of the road at the nearest lane (where the point projects onto its centreline; past a
+    lane's end, along its grade)."""
+
+    def __init__(self, lanes: list[Lane], step_m: float = SAMPLE_STEP_M):
+        pts, hw, same_next = [], [], []
+        for lane in lanes:
+            p = densify(lane.centre_world, step_m)
+            pts.append(p)
+            hw.append(np.full(len(p), lane.width_m / 2))
+            nxt = np.ones(len(p), dtype=bool)
+            nxt[-1] = False  # the last sample of a lane has no segment after it
+            same_next.append(nxt)
+        self.points = np.vstack(pts) if pts else np.zeros((0, 3))
+        self.half_width_m = np.concatenate(hw) if hw else np.zeros(0)
+        self._same_next = np.concatenate(same_next) if same_next else np.zeros(0, dtype=bool)
+        self._tree = cKDTree(self.points[:, :2]) if len(self.points) else None
+
+    def query(self, xy: np.ndarray, k: int = 6) -> tuple[np.ndarray, np.ndarray]:
+        """xy : (m, 2) float64 world → (signed_dist_m (m,), road_z_m (m,)), both float64."""
+        xy = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
+        if self._tree is None:
+            return np.full(len(xy), np.inf), np.zeros(len(xy))
+        k = min(k, len(self.points))
+        _, j = self._tree.query(xy, k=k)
+        j = j.reshape(len(xy), k)
+        best_d = np.full(len(xy), np.inf)
+        best_z = np.zeros(len(xy))
+        # each neighbour sample j: its segments j-1→j and j→j+1 (when in the same lane); project onto them
+        for a_idx in (j - 1, j):
+            valid = (a_idx >= 0) & self._same_next[np.clip(a_idx, 0, None)]
+            a_idx = np.clip(a_idx, 0, len(self.points) - 2)
+            A, B = self.points[a_idx], self.points[a_idx + 1]
+            AB = B[..., :2] - A[..., :2]
+            ab2 = np.sum(AB * AB, axis=-1)
+            t_raw = np.sum((xy[:, None, :] - A[..., :2]) * AB, axis=-1) / ab2
+            t = np.clip(t_raw, 0, 1)
+            foot = A + t[..., None] * (B - A)
+            d = np.hypot(*(xy[:, None, :] - foot[..., :2]).transpose(2, 0, 1))
+            # z continues the lane's grade past its end (up to _Z_EXTRAPOLATE_M): junction corners and
+            # terrain beyond a lane end stay on the road's plane
+            reach = _Z_EXTRAPOLATE_M / np.sqrt(ab2)
+            z_lane = A[..., 2] + np.clip(t_raw, -reach, 1 + reach) * (B[..., 2] - A[..., 2])
+            hw = np.where(t < 0.5, self.half_width_m[a_idx], self.half_width_m[a_idx + 1])
+            signed = np.where(valid, d - hw, np.inf)
+            col = np.argmin(signed, axis=1)
+            cand = signed[np.arange(len(xy)), col]
+            better = cand < best_d
+            best_d = np.where(better, cand, best_d)
+            best_z = np.where(better, z_lane[np.arange(len(xy)), col], best_z)
+        return best_d, best_z
+
+
+def _lane_ribbon(lane: Lane) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Triangulated lane surface: vertices (2k, 3) (left, right pairs), faces (2(k-1), 3) counter-clockwise
+    seen from above, and the centre (k-1, 2) of each quad (for clipping, one entry per face pair)."""
+    c = densify(lane.centre_world, RIBBON_STEP_M)
+    left, right = offset_polyline(c, lane.width_m / 2), offset_polyline(c, -lane.width_m / 2)
+    k = len(c)
+    verts = np.empty((2 * k, 3))
+    verts[0::2], verts[1::2] = left, right
+    i = np.arange(k - 1)
+    L0, R0, L1, R1 = 2 * i, 2 * i + 1, 2 * i + 2, 2 * i + 3
+    faces = np.column_stack([L0, R0, R1, L0, R1, L1]).reshape(-1, 3)
+    return verts, faces, (c[:-1, :2] + c[1:, :2]) / 2
+
+
+def ear_clip(poly_xy: np.ndarray) -> np.ndarray:
+    """Triangulate a simple polygon (m, 2) (either winding; closing duplicate allowed) → (t, 3) int64
+    vertex indices, counter-clockwise. Junction polygons have tens of vertices: a plain ear clipper."""
+    idx = list(range(len(poly_xy)))
+    if len(idx) > 3 and np.allclose(poly_xy[idx[0]], poly_xy[idx[-1]]):
+        idx.pop()
+    x, y = poly_xy[:, 0], poly_xy[:, 1]
+    area2 = sum(x[idx[i - 1]] * y[idx[i]] - x[idx[i]] * y[idx[i - 1]] for i in range(len(idx)))
+    if abs(area2) < 1e-9:
+        return np.zeros((0, 3), dtype=np.int64)
+    if area2 < 0:
+        idx.reverse()
+    tris = []
+    guard = 0
+    while len(idx) > 3 and guard < 4 * len(poly_xy) ** 2:
+        guard += 1
+        n = len(idx)
+        for k in range(n):
+            a, b, c = idx[k - 1], idx[k], idx[(k + 1) % n]
+            ab, ac = poly_xy[b] - poly_xy[a], poly_xy[c] - poly_xy[a]
+            if ab[0] * ac[1] - ab[1] * ac[0] <= 1e-12:
+                continue  # reflex or degenerate corner
+            others = np.array([i for i in idx if i not in (a, b, c)], dtype=np.int64)
+            if len(others) and _in_triangle(poly_xy[others], poly_xy[a], poly_xy[b], poly_xy[c]).any():
+                continue
+            tris.append((a, b, c))
+            idx.pop(k)
+            break
+        else:
+            break  # no ear left: the rest is degenerate (collinear), nothing to fill
+    if len(idx) == 3:
+        tris.append(tuple(idx))
+    return np.array(tris, dtype=np.int64).reshape(-1, 3)
+
+
+def _in_triangle(p: np.ndarray, a: np.ndarray, b: np.ndarray, c: np.ndarray) -> np.ndarray:
+    """(m,) bool: points p (m, 2) strictly inside or on the counter-clockwise triangle abc."""
+    def side(u, v):
+        return (v[0] - u[0]) * (p[:, 1] - u[1]) - (v[1] - u[1]) * (p[:, 0] - u[0])
+    return (side(a, b) >= -1e-12) & (side(b, c) >= -1e-12) & (side(c, a) >= -1e-12)
+
+
+def _road_mesh(lanes: list[Lane], junctions: list[np.ndarray], surface: RoadSurface,
+               focus_xy: np.ndarray | None, radius_m: float) -> tuple[np.ndarray, np.ndarray]:
+    """Road surface: (V, 3) float64 world vertices, (F, 3) int64 faces (lane ribbons, then junctions)."""
+    verts, faces, n = [], [], 0
+    for lane in lanes:
+        v, f, quad_xy = _lane_ribbon(lane)
+        if focus_xy is not None:
+            f = f[np.repeat(np.hypot(*(quad_xy - focus_xy).T) <= radius_m, 2)]
+        verts.append(v)
+        faces.append(f + n)
+        n += len(v)
+    for poly in junctions:
+        if focus_xy is not None and np.hypot(*(poly[:, :2] - focus_xy).T).min() > radius_m:
+            continue
+        tri = ear_clip(poly[:, :2])
+        if not len(tri):
+            continue
+        v = poly.copy()
+        v[:, 2] = surface.query(v[:, :2])[1]  # the lanes' z, not the node's (see module docstring)
+        verts.append(v)
+        faces.append(tri + n)
+        n += len(v)
+    if not verts:
+        return np.zeros((0, 3)), np.zeros((0, 3), dtype=np.int64)
+    return np.vstack(verts), np.vstack(faces).astype(np.int64)
+
+
+def _terrain(surface: RoadSurface, focus_xy: np.ndarray | None, radius_m: float,
+             road_xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Terrain grid beside the road: (V, 3) float64 world vertices, (F, 3) int64 faces. Each vertex sits
+    KERB_DROP_M below the road at its nearest lane; cells whose corners all lie under the road are dropped."""
+    if not len(road_xy):
+        return np.zeros((0, 3)), np.zeros((0, 3), dtype=np.int64)
+    lo, hi = road_xy.min(axis=0) - TERRAIN_WIDTH_M, road_xy.max(axis=0) + TERRAIN_WIDTH_M
+    if focus_xy is not None:
+        lo, hi = np.maximum(lo, focus_xy - radius_m), np.minimum(hi, focus_xy + radius_m)
+    # the cell: TERRAIN_CELL_M unless the band's area (estimated on an 8 m grid) needs more vertices
+    xy8, _, _ = _grid(lo, hi, 8.0)
+    area_m2 = _band(surface, xy8, focus_xy, radius_m).sum() * 64.0
+    cell = max(TERRAIN_CELL_M, float(np.sqrt(area_m2 / TERRAIN_MAX_VERTICES)))
+    xy, nx, ny = _grid(lo, hi, cell)
+    near = _band(surface, xy, focus_xy, radius_m)
+    dist = np.full(len(xy), np.inf)
+    z = np.zeros(len(xy))
+    dist[near], z[near] = surface.query(xy[near])
+    keep = near & (dist <= TERRAIN_WIDTH_M)
+    under = dist < -0.3  # under the road, with a margin for the centreline sampling
+    # two triangles per cell (counter-clockwise from above)
+    i, j = np.meshgrid(np.arange(nx - 1), np.arange(ny - 1), indexing="xy")
+    v00 = (j * nx + i).ravel()
+    v10, v01, v11 = v00 + 1, v00 + nx, v00 + nx + 1
+    faces = np.concatenate([np.column_stack([v00, v10, v11]), np.column_stack([v00, v11, v01])])
+    faces = faces[keep[faces].all(axis=1) & ~under[faces].all(axis=1)]
+    verts = np.column_stack([xy, z - KERB_DROP_M])
+    return _compact(verts, faces)
+
+
+def _grid(lo: np.ndarray, hi: np.ndarray, cell_m: float) -> tuple[np.ndarray, int, int]:
+    """Grid points (ny*nx, 2) covering [lo, hi], aligned to multiples of cell_m in world coordinates (the
+    same site gives the same grid), row-major in y; and nx, ny."""
+    gx = np.arange(np.floor(lo[0] / cell_m), np.ceil(hi[0] / cell_m) + 1) * cell_m
+    gy = np.arange(np.floor(lo[1] / cell_m), np.ceil(hi[1] / cell_m) + 1) * cell_m
+    XX, YY = np.meshgrid(gx, gy, indexing="xy")
+    return np.column_stack([XX.ravel(), YY.ravel()]), len(gx), len(gy)
+
+
+def _band(surface: RoadSurface, xy: np.ndarray, focus_xy: np.ndarray | None, radius_m: float) -> np.ndarray:
+    """(m,) bool: grid points in the focus circle whose nearest centreline sample is within reach of the
+    terrain band (a cheap superset of the band, refined by RoadSurface.query)."""
+    near = np.ones(len(xy), dtype=bool)
+    if focus_xy is not None:
+        near = np.hypot(*(xy - focus_xy).T) <= radius_m
+    d0, _ = surface._tree.query(xy[near], k=1, distance_upper_bound=TERRAIN_WIDTH_M + 8.0)
+    near[np.flatnonzero(near)[~np.isfinite(d0)]] = False
+    return near
+
+
+def _compact(verts: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Drop vertices no face uses; faces re-indexed."""
+    used, inverse = np.unique(faces, return_inverse=True)
+    return verts[used], inverse.reshape(faces.shape).astype(np.int64)
+
+
+def build_static_scene(net_path: Path, env: EnvironmentConfig, rng: np.random.Generator,
+                       focus_world: np.ndarray | None = None, radius_m: float = 250.0) -> StaticScene:
+    """The labelled static scene of a SUMO network, clipped to radius_m (horizontal) around focus_world
+    (the sensor site; None = the whole net). Clutter draws come from `rng` only; no clutter lies within
+    the road footprint or within 2 m (horizontal) of focus_world. Vertices float64 world, metres."""
+    from sim.clutter import build_clutter  # clutter builds on this module's road geometry
+
+    lanes, junctions = read_net(Path(net_path))
+    focus_xy = None if focus_world is None else np.asarray(focus_world, dtype=np.float64)[:2]
+    if focus_xy is not None:  # lanes that reach into the focus circle (plus the terrain band)
+        reach = radius_m + TERRAIN_WIDTH_M + 10.0
+        lanes = [ln for ln in lanes if _polyline_distance(ln.centre_world[:, :2], focus_xy) <= reach]
+    surface = RoadSurface(lanes)
+
+    # road surface
+    road_v, road_f = _road_mesh(lanes, junctions, surface, focus_xy, radius_m)
+    road_v, road_f = _compact(road_v, road_f) if len(road_f) else (road_v[:0], road_f)
+    parts = [(road_v, road_f, LABEL_ROAD)]
+    # terrain beside it
+    if env.terrain:
+        road_xy = surface.points[:, :2]
+        if focus_xy is not None:
+            road_xy = road_xy[np.hypot(*(road_xy - focus_xy).T) <= radius_m + TERRAIN_WIDTH_M]
+        parts.append((*_terrain(surface, focus_xy, radius_m, road_xy), LABEL_TERRAIN))
+    # clutter beside the road
+    clutter = build_clutter(lanes, surface, env.clutter, rng, focus_xy, radius_m)
+    parts.append((clutter.vertices_world, clutter.faces, clutter.label))
+
+    verts, faces, labels, n = [], [], [], 0
+    for v, f, label in parts:
+        verts.append(v)
+        faces.append(f + n)
+        labels.append(np.full(len(f), label, dtype=np.uint8))
+        n += len(v)
+    return StaticScene(vertices_world=np.vstack(verts), faces=np.vstack(faces).astype(np.int64),
+                       face_label=np.concatenate(labels))
+
+
+def _polyline_distance(xy: np.ndarray, p: np.ndarray) -> float:
+    """Horizontal distance (m) from point p (2,) to a polyline xy (k, 2)."""
+    A, B = xy[:-1], xy[1:]
+    AB = B - A
+    t = np.clip(np.sum((p - A) * AB, axis=1) / np.maximum(np.sum(AB * AB, axis=1), 1e-12), 0, 1)
+    return float(np.hypot(*(A + t[:, None] * AB - p).T).min())
