@@ -61,7 +61,7 @@ class TrafficConfig:
     lane_change: Literal["none", "default", "aggressive"] = "default"
     routes: str = ""  # net/opendrive: SUMO routes file (also "sumo:..."); empty: flows on the reference edge
     depart_lane: Literal["best", "random", "free"] = "best"  # SUMO departLane of the generated flows
-    warmup_s: float = num(-1.0, -1.0, 3600.0)  # [s] traffic run before t = 0; -1: auto (past the mount)
+    warmup_s: float = num(-1.0, -1.0, 3600.0)  # [s] traffic before t = 0; -1: auto (road filled end to end)
 
 
 @dataclass(frozen=True)

@@ -13,8 +13,9 @@ Built nets write SUMO plain XML (`.nod.xml` with z, `.edg.xml` with 3D shapes, n
 and run netconvert with `--offset.disable-normalization`, so `world` (SUMO network coordinates) equals
 the builder's coordinates: the reference edge starts at the origin heading +x. Grades apply along the
 whole chain, as a vertical profile of the built line (z = grade · distance along it; lanes spread to its
-right, so on a bend a lane at radius R + d has slope grade · R / (R + d)). Built and converted nets are cached under
-`$ROADCAL_CACHE/nets` (default `~/.cache/roadcal/nets`) by a hash of the netconvert input and version.
+right, so on a bend a lane at radius R + d has slope grade · R / (R + d)). Built and converted nets are
+cached under `$ROADCAL_CACHE/nets` (default `~/.cache/roadcal/nets`) by a hash of the netconvert input
+and version.
 
 Station: the 3D distance along the reference lane's shape from its start (SUMO's lane position, as
 netconvert sets a lane's length to its 3D shape length). It never runs across edges.
@@ -245,7 +246,8 @@ def plain_xml(scenario: Scenario) -> tuple[str, str]:
     lane_attrs = f'numLanes="{road.lanes}" width="{road.lane_width_m:g}" speed="{road.speed_limit_mps:g}"'
     edges = ["<edges>"]
     for i, (edge_id, pts) in enumerate(pieces_3d):
-        edges.append(f'    <edge id="{edge_id}" from="n{i}" to="n{i + 1}" {lane_attrs} shape="{shape(pts)}"/>')
+        edges.append(f'    <edge id="{edge_id}" from="n{i}" to="n{i + 1}" {lane_attrs} '
+                     f'shape="{shape(pts)}"/>')
         if road.bidirectional:
             rev_id = "rev" if edge_id == "ref" else f"rev_{edge_id}"
             edges.append(f'    <edge id="{rev_id}" from="n{i + 1}" to="n{i}" {lane_attrs} '

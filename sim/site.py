@@ -38,7 +38,8 @@ def mount_site(network: Network, mount: MountConfig) -> MountSite:
     """The site of `mount` on `network`'s reference lane. Raises ScenarioError if the station is off it."""
     length_m = network.reference_length_m
     if mount.station_m > length_m:
-        raise ScenarioError(f"mount.station_m = {mount.station_m:g} is not allowed; expected [0, {length_m:.2f}] "
+        raise ScenarioError(f"mount.station_m = {mount.station_m:g} is not allowed; "
+                            f"expected [0, {length_m:.2f}] "
                             f"(the length of reference lane '{network.reference_lane}')")
     frame = network.road_frame(mount.station_m)
     origin = frame.origin_world - mount.offset_m * frame.y_world + mount.height_m * frame.z_world

@@ -53,7 +53,8 @@ def routes_xml(scenario: Scenario, network: Network, end_s: float) -> str:
             continue
         vt = VTYPES[name]
         attrs = {"id": vt.id, "vClass": vt.vclass, "length": f"{vt.length_m:g}", "width": f"{vt.width_m:g}",
-                 "height": f"{vt.height_m:g}", "minGap": f"{vt.min_gap_m:g}", "maxSpeed": f"{vt.max_speed_mps:g}",
+                 "height": f"{vt.height_m:g}", "minGap": f"{vt.min_gap_m:g}",
+                 "maxSpeed": f"{vt.max_speed_mps:g}",
                  "guiShape": GUI_SHAPES.get(vt.vclass, "passenger"), "probability": f"{share:g}", **lc}
         lines.append("        <vType " + " ".join(f'{k}="{v}"' for k, v in attrs.items()) + "/>")
     lines.append("    </vTypeDistribution>")
@@ -90,6 +91,9 @@ class TrafficSim:
             _active.close()  # libsumo holds one simulation per process
         if libsumo.isLoaded():  # started by someone else, outside a TrafficSim
             libsumo.close()
+        if not scenario.traffic.routes and not any(v > 0 for v in scenario.traffic.vtype_mix.values()):
+            raise ScenarioError("traffic.vtype_mix = {} is not allowed; expected at least one vehicle type "
+                                f"with a share > 0 ({', '.join(VTYPES)})")
         self.step_s = scenario.step_s
         self._tmp = Path(tempfile.mkdtemp(prefix="roadcal-traffic-"))
         warmup_s = scenario.traffic.warmup_s
@@ -102,14 +106,18 @@ class TrafficSim:
         else:
             routes = self._tmp / "traffic.rou.xml"
             routes.write_text(routes_xml(scenario, network, end_s))
-        cmd = ["sumo", "-n", str(network.net_path), "-r", str(routes), "--step-length", f"{scenario.step_s:g}",
-               "--seed", str(int(seed)), "--begin", "0", "--no-step-log", "true", "--no-warnings", "true",
-               "--duration-log.disable", "true", "--xml-validation", "never"]
+        cmd = ["sumo", "-n", str(network.net_path), "-r", str(routes),
+               "--step-length", f"{scenario.step_s:g}", "--seed", str(int(seed)), "--begin", "0",
+               "--no-step-log", "true", "--no-warnings", "true", "--duration-log.disable", "true",
+               "--xml-validation", "never"]
         try:
             libsumo.start(cmd)
         except libsumo.TraCIException as exc:
+            if libsumo.isLoaded():
+                libsumo.close()
             self._cleanup()
-            raise ScenarioError(f"SUMO cannot start the traffic of {routes}: {str(exc).splitlines()[0]}") from None
+            where = "traffic.routes" if scenario.traffic.routes else "traffic"
+            raise ScenarioError(f"{where}: SUMO rejects {routes}: {str(exc).splitlines()[0]}") from None
         _active = self
         self._open = True
         self._type_dims: dict[str, tuple[str, float, float, float]] = {}
@@ -152,10 +160,12 @@ class TrafficSim:
         slope = np.radians(np.array([v.getSlope(i) for i in ids], dtype=np.float64))
         speed = np.array([v.getSpeed(i) for i in ids], dtype=np.float64)
         length, width, height = (np.array([d[k] for d in dims], dtype=np.float64) for k in (1, 2, 3))
-        forward = np.stack([np.cos(slope) * np.cos(heading), np.cos(slope) * np.sin(heading), np.sin(slope)], axis=1)
+        forward = np.stack([np.cos(slope) * np.cos(heading), np.cos(slope) * np.sin(heading), np.sin(slope)],
+                           axis=1)
         return VehicleStates(
             time_s=self.time_s, ids=np.array(ids, dtype=str), vtype=np.array(vtype, dtype=str),
-            vclass=np.array([d[0] for d in dims], dtype=str), centre_world=front - 0.5 * length[:, None] * forward,
+            vclass=np.array([d[0] for d in dims], dtype=str),
+            centre_world=front - 0.5 * length[:, None] * forward,
             heading_rad=heading, slope_rad=slope, speed_mps=speed, length_m=length, width_m=width,
             height_m=height)
 

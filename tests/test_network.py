@@ -26,11 +26,13 @@ TINY_XODR = """<?xml version="1.0" standalone="yes"?>
     <elevationProfile><elevation s="0.0" a="0.0" b="0.03" c="0.0" d="0.0"/></elevationProfile>
     <lanes>
       <laneSection s="0.0">
-        <left><lane id="1" type="driving" level="false"><link/><width sOffset="0" a="3.5" b="0" c="0" d="0"/></lane></left>
+        <left>
+          <lane id="1" type="driving" level="false"><width sOffset="0" a="3.5" b="0" c="0" d="0"/></lane>
+        </left>
         <center><lane id="0" type="driving" level="false"><link/></lane></center>
         <right>
-          <lane id="-1" type="driving" level="false"><link/><width sOffset="0" a="3.5" b="0" c="0" d="0"/></lane>
-          <lane id="-2" type="driving" level="false"><link/><width sOffset="0" a="3.5" b="0" c="0" d="0"/></lane>
+          <lane id="-1" type="driving" level="false"><width sOffset="0" a="3.5" b="0" c="0" d="0"/></lane>
+          <lane id="-2" type="driving" level="false"><width sOffset="0" a="3.5" b="0" c="0" d="0"/></lane>
         </right>
       </laneSection>
     </lanes>
@@ -120,7 +122,8 @@ def test_arc_tangent_matches_analytic_circle(cache, radius_m, angle_deg, lanes, 
 
 def test_s_curve_bends_left_then_back(cache):
     radius_m, angle_deg = 200.0, 30.0
-    net = build_network(scenario(kind="s_curve", radius_m=radius_m, angle_deg=angle_deg, grade_pct=2.0), cache)
+    net = build_network(scenario(kind="s_curve", radius_m=radius_m, angle_deg=angle_deg, grade_pct=2.0),
+                        cache)
     length = net.reference_length_m
     lane_offset_m = 2.5 * 3.5
     # the reference lane runs at radius R + offset in the first (left) bend, R − offset in the second
@@ -158,7 +161,8 @@ def test_bremen_highway_net(cache):
     frame = net.road_frame(300.0)
     # the origin lies on the lane polyline: its distance to the nearest segment is ~0
     a, b = shape[:-1], shape[1:]
-    t = np.clip(np.einsum("ij,ij->i", frame.origin_world - a, b - a) / np.einsum("ij,ij->i", b - a, b - a), 0, 1)
+    ab = b - a
+    t = np.clip(np.einsum("ij,ij->i", frame.origin_world - a, ab) / np.einsum("ij,ij->i", ab, ab), 0, 1)
     assert np.min(np.linalg.norm(a + t[:, None] * (b - a) - frame.origin_world, axis=1)) < 1e-6
     assert_frame_orthonormal(frame)
 
@@ -207,7 +211,8 @@ def one_line_error(fn) -> str:
 
 def test_bad_inputs_raise_one_line_scenario_errors(cache, tmp_path):
     missing = tmp_path / "nope.net.xml"
-    msg = one_line_error(lambda: build_network(scenario(kind="net", path=str(missing), reference_edge="a"), cache))
+    s = scenario(kind="net", path=str(missing), reference_edge="a")
+    msg = one_line_error(lambda: build_network(s, cache))
     assert msg == f"road.path: network file not found: {missing}"
 
     s = scenario(str(tmp_path / "x.toml"), kind="opendrive", path="gone.xodr", reference_edge="a")

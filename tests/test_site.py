@@ -31,7 +31,8 @@ def test_level_straight_site_is_right_of_travel_and_up(cache):
 
 def test_site_on_a_grade_stands_along_the_surface_normal(cache):
     g = 0.08
-    net = build_network(parse_scenario({"name": "t", "road": {"kind": "straight", "grade_pct": 100 * g}}), cache)
+    s = parse_scenario({"name": "t", "road": {"kind": "straight", "grade_pct": 100 * g}})
+    net = build_network(s, cache)
     site = mount_site(net, MountConfig(station_m=100.0, offset_m=0.0, height_m=10.0))
     pitch = math.atan(g)
     lane_point = site.road_frame.origin_world

@@ -47,8 +47,9 @@ def test_road_is_populated_at_t0_in_both_directions(cache):
 
 def test_centre_is_front_bumper_moved_back_half_a_length(cache):
     grade = 0.06
-    s, net = make(cache, {"kind": "straight", "length_m": 300.0, "bidirectional": True, "grade_pct": 100 * grade},
-                  {"flow_veh_h": 2500.0, "warmup_s": 12.0, "vtype_mix": {"passenger": 0.5, "truck": 0.3, "bus": 0.2}})
+    mix = {"passenger": 0.5, "truck": 0.3, "bus": 0.2}
+    road = {"kind": "straight", "length_m": 300.0, "bidirectional": True, "grade_pct": 100 * grade}
+    s, net = make(cache, road, {"flow_veh_h": 2500.0, "warmup_s": 12.0, "vtype_mix": mix})
     with TrafficSim(s, net, seed=2) as sim:
         st = sim.step()
         assert len(st) >= 8
@@ -56,7 +57,8 @@ def test_centre_is_front_bumper_moved_back_half_a_length(cache):
         forward = np.stack([np.cos(st.slope_rad) * np.cos(st.heading_rad),
                             np.cos(st.slope_rad) * np.sin(st.heading_rad), np.sin(st.slope_rad)], axis=1)
         np.testing.assert_allclose(st.centre_world + 0.5 * st.length_m[:, None] * forward, front, atol=1e-9)
-        np.testing.assert_allclose(np.linalg.norm(front - st.centre_world, axis=1), 0.5 * st.length_m, atol=1e-9)
+        half_length = np.linalg.norm(front - st.centre_world, axis=1)
+        np.testing.assert_allclose(half_length, 0.5 * st.length_m, atol=1e-9)
         # on a straight grade the centre sits on the lane surface z = g·x, and the slope is ±atan(g)
         np.testing.assert_allclose(st.centre_world[:, 2], grade * st.centre_world[:, 0], atol=0.01)
         uphill = np.char.startswith(st.ids, "fwd.")
@@ -148,6 +150,19 @@ def test_missing_routes_file_and_closed_sim(cache, tmp_path):
     with pytest.raises(ScenarioError) as info:
         TrafficSim(s, net, seed=1)
     assert str(info.value) == f"traffic.routes: routes file not found: {tmp_path / 'none.rou.xml'}"
+
+    (tmp_path / "bad.rou.xml").write_text('<routes><flow id="x" route="nope" begin="0" end="9" period="1"/></routes>')
+    s, net = make(cache, {"kind": "straight", "length_m": 100.0},
+                  {"routes": str(tmp_path / "bad.rou.xml"), "warmup_s": 0.0})
+    with pytest.raises(ScenarioError) as info:
+        TrafficSim(s, net, seed=1)
+    assert str(info.value) == (f"traffic.routes: SUMO rejects {tmp_path / 'bad.rou.xml'}: "
+                               "The route 'nope' for flow 'x' is not known.")
+    assert not libsumo.isLoaded()
+
+    s, net = make(cache, {"kind": "straight", "length_m": 100.0}, {"vtype_mix": {}, "warmup_s": 0.0})
+    with pytest.raises(ScenarioError, match=r"^traffic.vtype_mix = \{\} is not allowed"):
+        TrafficSim(s, net, seed=1)
 
     s, net = make(cache, {"kind": "straight", "length_m": 100.0}, {"warmup_s": 0.0})
     first = TrafficSim(s, net, seed=1)
