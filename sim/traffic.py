@@ -121,6 +121,7 @@ class TrafficSim:
         _active = self
         self._open = True
         self._type_dims: dict[str, tuple[str, float, float, float]] = {}
+        self._type_of: dict[str, str] = {}  # vehicle id → vType id (fixed for a vehicle's life)
         route_length_m = {name: sum(libsumo.lane.getLength(f"{e}_0") for e in edges)
                           for name, edges in (("fwd", network.forward_route), ("rev", network.reverse_route))
                           if edges}
@@ -153,7 +154,9 @@ class TrafficSim:
         v = self._libsumo.vehicle
         ids = sorted(v.getIDList())
         n = len(ids)
-        vtype = [v.getTypeID(i) for i in ids]
+        vtype = [self._vtype_of(i) for i in ids]
+        if len(self._type_of) > 2 * n + 64:  # forget vehicles that have left
+            self._type_of = dict(zip(ids, vtype, strict=True))
         dims = [self._dims(t) for t in vtype]
         front = np.array([v.getPosition3D(i) for i in ids], dtype=np.float64).reshape(n, 3)
         heading = heading_rad_from_sumo_angle(np.array([v.getAngle(i) for i in ids], dtype=np.float64))
@@ -186,6 +189,12 @@ class TrafficSim:
         self.close()
 
     # ---- internals ----------------------------------------------------------------------------------
+
+    def _vtype_of(self, vehicle_id: str) -> str:
+        type_id = self._type_of.get(vehicle_id)
+        if type_id is None:
+            type_id = self._type_of[vehicle_id] = self._libsumo.vehicle.getTypeID(vehicle_id)
+        return type_id
 
     def _dims(self, type_id: str) -> tuple[str, float, float, float]:
         """(vClass, length, width, height) of a vType, read from SUMO once per type."""
