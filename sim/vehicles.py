@@ -51,34 +51,53 @@ def _wheels(xs: tuple[float, ...], half_track_m: float, radius_m: float, width_m
     return [_wheel(x, s * half_track_m, radius_m, width_m) for x in xs for s in (-1.0, 1.0)]
 
 
+def _body_with_arches(L: float, W: float, z0: float, z1: float, z_top: float, axles: tuple[float, ...],
+                      r: float, tw: float) -> list[trimesh.Trimesh]:
+    """A full-length body from z0 to z_top whose sides, below z1, are cut away around each axle (wheel
+    arches), so the wheels show from the side; a narrower core keeps the body in one piece there."""
+    core_hw = W / 2 - tw - 0.04
+    parts = [_box(-L / 2, L / 2, -W / 2, W / 2, z1, z_top), _box(-L / 2, L / 2, -core_hw, core_hw, z0, z1)]
+    arch = r + 0.05
+    cuts = sorted((x - arch, x + arch) for x in axles)
+    edges = [-L / 2] + [e for c in cuts for e in c] + [L / 2]
+    for x0, x1 in zip(edges[0::2], edges[1::2]):
+        if x1 - x0 > 0.05:
+            parts.append(_box(x0, x1, -W / 2, W / 2, z0, z1))
+    return parts
+
+
 def _passenger(L: float, W: float, H: float) -> list[trimesh.Trimesh]:
     r, tw = 0.33, 0.22
-    body_z0, body_z1 = 0.45 * r, 0.62 * H
-    parts = [_box(-L / 2, L / 2, -W / 2, W / 2, body_z0, body_z1)]
+    axles = (0.32 * L, -0.32 * L)
+    body_top = 0.62 * H
+    parts = _body_with_arches(L, W, 0.15, 2 * r + 0.04, body_top, axles, r, tw)
     # greenhouse: starts behind the bonnet, windscreen and rear window raked
-    parts.append(_frustum(-0.40 * L, 0.18 * L, 0.46 * W, body_z1, H, -0.30 * L, 0.02 * L, 0.40 * W))
-    parts += _wheels((0.32 * L, -0.32 * L), W / 2 - tw / 2 - 0.02, r, tw)
+    parts.append(_frustum(-0.40 * L, 0.18 * L, 0.46 * W, body_top, H, -0.30 * L, 0.02 * L, 0.40 * W))
+    parts += _wheels(axles, W / 2 - tw / 2 - 0.02, r, tw)
     return parts
 
 
 def _truck(L: float, W: float, H: float) -> list[trimesh.Trimesh]:
     r, tw = 0.5, 0.3
-    chassis_z0, chassis_z1 = 0.55 * r, 2.0 * r + 0.1  # the frame rails, over the whole length
+    chassis_z0, chassis_z1 = 0.55 * r, 2.0 * r + 0.1  # the frame rails between the wheels, whole length
     cab_len, gap = 0.25 * L, 0.3  # cab at the front, then a gap, then the cargo box
     cab_x0 = L / 2 - cab_len
+    front = L / 2 - 0.6 * cab_len
     parts = [
         _box(-L / 2, L / 2, -0.35 * W, 0.35 * W, chassis_z0, chassis_z1),
-        _box(cab_x0, L / 2, -0.48 * W, 0.48 * W, chassis_z0, 0.85 * H),  # cab, lower than the box
+        _box(front + r + 0.05, L / 2, -0.48 * W, 0.48 * W, chassis_z0, chassis_z1),  # front bumper
+        _box(cab_x0, L / 2, -0.48 * W, 0.48 * W, chassis_z1, 0.85 * H),  # cab, lower than the box
         _box(-L / 2, cab_x0 - gap, -W / 2, W / 2, chassis_z1, H),  # cargo box
     ]
-    parts += _wheels((L / 2 - 0.6 * cab_len, -0.25 * L, -0.40 * L), W / 2 - tw / 2 - 0.02, r, tw)
+    parts += _wheels((front, -0.25 * L, -0.40 * L), W / 2 - tw / 2 - 0.02, r, tw)
     return parts
 
 
 def _bus(L: float, W: float, H: float) -> list[trimesh.Trimesh]:
     r, tw = 0.5, 0.3
-    parts = [_box(-L / 2, L / 2, -W / 2, W / 2, 0.6 * r, H)]
-    parts += _wheels((0.30 * L, -0.25 * L), W / 2 - tw / 2 - 0.02, r, tw)
+    axles = (0.30 * L, -0.25 * L)
+    parts = _body_with_arches(L, W, 0.3, 2 * r + 0.1, H, axles, r, tw)
+    parts += _wheels(axles, W / 2 - tw / 2 - 0.02, r, tw)
     return parts
 
 

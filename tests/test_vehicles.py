@@ -164,3 +164,21 @@ def test_custom_vtype_template_dims():
     vt = VType("van", "delivery", 6.5, 2.1, 2.6, 2.5, 30.0)  # unknown vClass → passenger shape
     mesh = vehicle_template(vt)
     np.testing.assert_allclose(mesh.extents, [6.5, 2.1, 2.6], atol=1e-9)
+
+
+@pytest.mark.parametrize("vid", list(VTYPES))
+def test_wheels_show_from_the_side(vid):
+    """A horizontal ray from beside the vehicle at a wheel's hub hits that wheel, not the body (arches)."""
+    mesh = vehicle_templates()[vid]
+    wheels = [p for p in mesh.split(only_watertight=False) if p.bounds[0, 2] < 1e-9]
+    for side in (1.0, -1.0):
+        for w in wheels:
+            hub = w.bounds.mean(axis=0)
+            origin = np.array([[hub[0], side * 10.0, hub[2]]])
+            loc, _, _ = mesh.ray.intersects_location(origin, np.array([[0.0, -side, 0.0]]), multiple_hits=False)
+            assert len(loc) == 1
+            # the first surface met from this side is the outer face of the near wheel (or the far one
+            # for the single-track motorcycle, whose wheels are on the centre line)
+            near = [v for v in wheels if np.allclose(v.bounds[:, 0], w.bounds[:, 0]) and
+                    side * v.bounds.mean(axis=0)[1] >= -1e-9]
+            assert any(np.all(loc[0] >= v.bounds[0] - 1e-6) and np.all(loc[0] <= v.bounds[1] + 1e-6) for v in near)
