@@ -1,0 +1,428 @@
+"""A rotating LiDAR: scan pattern, per-firing timing, vehicle motion per firing, sensor effects → a frame.
+
+Scan pattern (sim/sensors.py has the conventions): C columns per revolution, column c fires at
+t_c = c / (C · rate_hz) after the frame's stamp with azimuth −2π c / C (the head turns clockwise seen from
+above) plus each beam's azimuth offset; beam b has the table's elevation. Rays are ordered column by
+column, ring (beam sorted by elevation, 0 = lowest) within a column; points keep that firing order.
+
+Truth: the sensor's axes in the world are R_world_sensor = R_world_road @ R_road_sensor; a point in the
+sensor frame is range × beam direction (sensor frame); with noise off it is exact.
+
+Per frame (the fast path, DESIGN.md):
+1. static background: cast once per sensor pose and cached (recast when R_road_sensor changes);
+2. vehicles: poses at each time slice of `cfg.motion_slice_s` (0: per column), interpolated between the
+   two SUMO snapshots; for each vehicle only the rays inside its bounding sphere's angular footprint are
+   moved into its template frame and cast with tfar = the background hit; the nearest hit wins;
+3. sensor effects from the one generator: range limits, Gaussian range noise, beam angle jitter, dropout,
+   intensity.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import trimesh
+
+from sim.config import SensorConfig
+from sim.frames import R_world_vehicle
+from sim.raycast import ParallelCaster, SceneCaster, VehicleCaster
+from sim.sensors import SensorSpec, check_sensor_config
+from sim.vehicles import template_keys, vehicle_scales
+from sim.world import (
+    LABEL_CLUTTER,
+    LABEL_NONE,
+    LABEL_ROAD,
+    LABEL_TERRAIN,
+    LABEL_VEHICLE,
+    StaticScene,
+    VehicleStates,
+)
+
+# Diffuse reflectivity per class label (index = label): asphalt ~0.1, grass/soil ~0.3, painted poles and
+# signs ~0.5, car paint ~0.6. Intensity = reflectivity × |cos incidence| × (R_REF / max(r, R_REF))², in [0, 1].
+REFLECTIVITY = np.zeros(8, dtype=np.float32)
+REFLECTIVITY[[LABEL_NONE, LABEL_ROAD, LABEL_TERRAIN, LABEL_CLUTTER, LABEL_VEHICLE]] = [0.0, 0.12, 0.3, 0.5, 0.6]
+INTENSITY_REF_RANGE_M = 10.0
+
+
+@dataclass(frozen=True, eq=False)
+class LidarFrame:
+    """One revolution, in firing order.
+
+    stamp_s       : float, simulation time of the frame's first firing, s
+    points_sensor : (n, 3) float32, sensor frame, metres
+    time_s        : (n,) float32, firing time since the frame's first firing, s
+    ring          : (n,) int16, beam index in elevation order (0 = lowest)
+    intensity     : (n,) float32, in [0, 1]
+    label         : (n,) uint8, LABEL_ROAD / TERRAIN / CLUTTER / VEHICLE
+    instance      : (n,) int32, index into `vehicle_ids`, −1 for static surfaces
+    vehicle_ids   : (V,) str, SUMO ids: the rows of states_t0, then those only in states_t1
+    """
+
+    stamp_s: float
+    points_sensor: np.ndarray
+    time_s: np.ndarray
+    ring: np.ndarray
+    intensity: np.ndarray
+    label: np.ndarray
+    instance: np.ndarray
+    vehicle_ids: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.points_sensor)
+
+
+# ---- vehicle motion between two snapshots -----------------------------------------------------------
+
+@dataclass(frozen=True, eq=False)
+class VehicleTrack:
+    """The vehicles of two SUMO snapshots, matched by id, as functions of time.
+
+    ids, vtype, vclass : (V,) the union: rows of states_t0 first, then ids only in states_t1
+    dims_m             : (V, 3) float64 length, width, height
+    Poses between the snapshots are linear in time (heading on the circle); a vehicle in only one
+    snapshot moves from it with its speed along its heading (and slope).
+    """
+
+    ids: np.ndarray
+    vtype: np.ndarray
+    vclass: np.ndarray
+    dims_m: np.ndarray
+    _c0: np.ndarray
+    _c1: np.ndarray
+    _h0: np.ndarray
+    _dh: np.ndarray
+    _s0: np.ndarray
+    _ds: np.ndarray
+    _t0: np.ndarray  # (V,) time of the first pose, s
+    _rate: np.ndarray  # (V,) 1/(t1 − t0) for interpolated vehicles, 0 for extrapolated ones
+    _v: np.ndarray  # (V, 3) velocity for extrapolated vehicles (0 for interpolated), m/s
+
+    @staticmethod
+    def between(a: VehicleStates, b: VehicleStates) -> VehicleTrack:
+        index_b = {vid: j for j, vid in enumerate(np.asarray(b.ids).tolist())}
+        ids_a = np.asarray(a.ids).tolist()
+        in_a = set(ids_a)
+        only_b = [j for j, vid in enumerate(np.asarray(b.ids).tolist()) if vid not in in_a]
+        ja = np.array([index_b.get(vid, -1) for vid in ids_a], dtype=np.int64)  # row in b of each row of a
+        both = ja >= 0
+        nb = np.array(only_b, dtype=np.int64)
+
+        def cat(field: str, dtype=np.float64) -> np.ndarray:
+            va, vb = np.asarray(getattr(a, field)), np.asarray(getattr(b, field))
+            return np.concatenate([va.astype(dtype), vb[nb].astype(dtype)])
+
+        c_a = np.asarray(a.centre_world, dtype=np.float64).reshape(-1, 3)
+        c_b = np.asarray(b.centre_world, dtype=np.float64).reshape(-1, 3)
+        h, s, v = cat("heading_rad"), cat("slope_rad"), cat("speed_mps")
+        c0 = np.concatenate([c_a, c_b[nb]])
+        c1, h1, s1 = c0.copy(), h.copy(), s.copy()
+        n_a = len(ids_a)
+        c1[:n_a][both] = c_b[ja[both]]
+        h1[:n_a][both] = np.asarray(b.heading_rad, dtype=np.float64)[ja[both]]
+        s1[:n_a][both] = np.asarray(b.slope_rad, dtype=np.float64)[ja[both]]
+        dt = float(b.time_s) - float(a.time_s)
+        interp = np.zeros(len(c0), dtype=bool)
+        interp[:n_a] = both & (dt > 0)
+        t0 = np.concatenate([np.full(n_a, float(a.time_s)), np.full(len(nb), float(b.time_s))])
+        forward = np.stack([np.cos(h) * np.cos(s), np.sin(h) * np.cos(s), np.sin(s)], axis=1)
+        vel = np.where(interp[:, None], 0.0, v[:, None] * forward)
+        dh = np.where(interp, (h1 - h + np.pi) % (2 * np.pi) - np.pi, 0.0)
+        return VehicleTrack(
+            ids=cat("ids", object), vtype=cat("vtype", object), vclass=cat("vclass", object),
+            dims_m=np.stack([cat("length_m"), cat("width_m"), cat("height_m")], axis=1),
+            _c0=c0, _c1=np.where(interp[:, None], c1, c0), _h0=h, _dh=dh, _s0=s,
+            _ds=np.where(interp, s1 - s, 0.0), _t0=t0, _rate=np.where(interp, 1.0 / dt if dt > 0 else 0.0, 0.0),
+            _v=vel)
+
+    def __len__(self) -> int:
+        return len(self.ids)
+
+    def poses(self, times_s: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Poses at T times: centre_world (T, V, 3), heading_rad (T, V), slope_rad (T, V), float64."""
+        dt = np.asarray(times_s, dtype=np.float64)[:, None] - self._t0[None, :]  # (T, V)
+        alpha = dt * self._rate[None, :]
+        centre = self._c0[None] + alpha[..., None] * (self._c1 - self._c0)[None] + dt[..., None] * self._v[None]
+        return centre, self._h0[None] + alpha * self._dh[None], self._s0[None] + alpha * self._ds[None]
+
+    def states_at(self, t_s: float) -> VehicleStates:
+        """The vehicles at one instant, as VehicleStates (truth boxes at a firing time)."""
+        c, h, s = self.poses(np.array([t_s]))
+        speed = np.linalg.norm((self._c1 - self._c0) * self._rate[:, None] + self._v, axis=1)
+        return VehicleStates(time_s=float(t_s), ids=self.ids, vtype=self.vtype, vclass=self.vclass,
+                             centre_world=c[0], heading_rad=h[0], slope_rad=s[0], speed_mps=speed,
+                             length_m=self.dims_m[:, 0], width_m=self.dims_m[:, 1], height_m=self.dims_m[:, 2])
+
+
+# ---- the sensor -------------------------------------------------------------------------------------
+
+def beam_directions(spec: SensorSpec, columns: int) -> tuple[np.ndarray, np.ndarray]:
+    """Nominal ray azimuth and elevation of every (column, ring), sensor frame, radians.
+
+    Returns az_rad, el_rad : (columns · B,) float64, column-major (ray k = column · B + ring).
+    """
+    col_az = -2.0 * np.pi * np.arange(columns) / columns  # clockwise rotation seen from above
+    az = col_az[:, None] + np.radians(spec.azimuth_offset_deg)[None, :]
+    el = np.broadcast_to(np.radians(spec.elevation_deg)[None, :], az.shape)
+    return az.ravel(), np.ascontiguousarray(el).ravel()
+
+
+def _unit(az: np.ndarray, el: np.ndarray) -> np.ndarray:
+    ce = np.cos(el)
+    return np.stack([ce * np.cos(az), ce * np.sin(az), np.sin(el)], axis=-1)
+
+
+@dataclass(frozen=True, eq=False)
+class _Background:
+    """The static background cast for one sensor pose (all arrays per ray, length N)."""
+
+    key: bytes
+    dirs_local: np.ndarray  # (N, 3) float32, unit ray directions in the local frame
+    t_m: np.ndarray  # (N,) float32, nearest static hit (inf: none within max range)
+    label: np.ndarray  # (N,) uint8
+    cos_inc: np.ndarray  # (N,) float32, |cos| of the incidence angle
+
+
+class Lidar:
+    """A spinning LiDAR at a fixed place: `scan()` gives one revolution.
+
+    spec                : SensorSpec (beam table, ranges)
+    cfg                 : SensorConfig (columns, rate, noise, motion slice, threads); checked against spec
+    scene               : StaticScene, world frame
+    templates           : {template key → trimesh in the vehicle frame} (sim.vehicles.vehicle_templates())
+    sensor_origin_world : (3,) float64, metres
+    R_world_road        : (3, 3) float64, the road frame's axes at the site, world frame
+    rng                 : the generator every noise draw comes from
+    """
+
+    def __init__(self, spec: SensorSpec, cfg: SensorConfig, scene: StaticScene,
+                 templates: dict[str, trimesh.Trimesh], sensor_origin_world: np.ndarray,
+                 R_world_road: np.ndarray, rng: np.random.Generator):
+        check_sensor_config(spec, cfg)
+        self.spec, self.cfg, self.rng = spec, cfg, rng
+        self.origin_world = np.asarray(sensor_origin_world, dtype=np.float64).reshape(3)
+        self.R_world_road = np.asarray(R_world_road, dtype=np.float64)
+        self.templates = templates
+        C, B = cfg.columns, spec.beams
+        self.columns, self.beams = C, B
+        # scan pattern: per-ray nominal direction (sensor frame), firing time, ring
+        self.az_rad, self.el_rad = beam_directions(spec, C)
+        self.dirs_sensor = _unit(self.az_rad, self.el_rad)  # (N, 3) float64
+        self.dirs_sensor32 = self.dirs_sensor.astype(np.float32)
+        self.col_time_s = np.arange(C) / (C * cfg.rate_hz)  # (C,) float64
+        self.ray_time_s = np.repeat(self.col_time_s, B).astype(np.float32)
+        self.ray_ring = np.tile(np.arange(B, dtype=np.int16), C)
+        # motion slices: runs of columns that share one vehicle pose (at the slice's mean firing time)
+        if cfg.motion_slice_s > 0:
+            slice_of_col = np.floor(self.col_time_s / cfg.motion_slice_s + 1e-9).astype(np.int64)
+            _, self.slice_of_col = np.unique(slice_of_col, return_inverse=True)
+        else:
+            self.slice_of_col = np.arange(C)
+        n_slices = int(self.slice_of_col.max()) + 1
+        self.slice_time_s = (np.bincount(self.slice_of_col, self.col_time_s, n_slices)
+                             / np.bincount(self.slice_of_col, minlength=n_slices))
+        cols = np.arange(C)
+        self.slice_col_lo = np.full(n_slices, C, np.int64)
+        np.minimum.at(self.slice_col_lo, self.slice_of_col, cols)
+        self.slice_col_hi = np.zeros(n_slices, np.int64)
+        np.maximum.at(self.slice_col_hi, self.slice_of_col, cols)
+        self._el_sorted = np.radians(spec.elevation_deg)
+        self._off = np.radians(spec.azimuth_offset_deg)
+        self._off_mid = (self._off.max() + self._off.min()) / 2
+        self._off_half = (self._off.max() - self._off.min()) / 2
+        # engines, built once
+        self.caster = ParallelCaster(cfg.threads)
+        self.static = SceneCaster(scene, self.origin_world)
+        self.vehicles = VehicleCaster(templates)
+        self._background: _Background | None = None
+
+    # -- 1. background --------------------------------------------------------------------------------
+    def _static_background(self, R_local_sensor: np.ndarray) -> _Background:
+        key = R_local_sensor.tobytes()
+        if self._background is not None and self._background.key == key:
+            return self._background
+        dirs_local = (self.dirs_sensor @ R_local_sensor.T).astype(np.float32)
+        origins = np.zeros_like(dirs_local)
+        hits = self.static.cast(self.caster, origins, dirs_local, self.spec.max_range_m)
+        hit = hits.prim >= 0
+        label = np.zeros(len(hits.prim), np.uint8)
+        label[hit] = self.static.face_label[hits.prim[hit]]
+        self._background = _Background(key, dirs_local, hits.t_m, label, _cos_incidence(hits.normal, dirs_local))
+        return self._background
+
+    # -- 2. vehicles ----------------------------------------------------------------------------------
+    def _candidate_rays(self, centre_s: np.ndarray, radius_m: np.ndarray
+                        ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """The rays that may hit each vehicle: those inside the cone its bounding sphere subtends from the
+        sensor, per motion slice (exact for the sphere, so conservative for the vehicle).
+
+        centre_s : (S, V, 3) sphere centres in the sensor frame per slice, metres; radius_m : (V,)
+        Returns the active (slice, vehicle) pairs s_idx, v_idx (P,) and the rays ray (m,) with their pair
+        (m,) index into them, int64; rays come grouped by pair.
+        """
+        C, B = self.columns, self.beams
+        per_rad = C / (2.0 * np.pi)
+        dist = np.linalg.norm(centre_s, axis=2)  # (S, V)
+        radius = radius_m[None, :] * (1.0 + 1e-6) + 1e-4  # margin over rounding
+        inside = dist <= radius
+        sin_a = np.where(inside, 1.0, radius / np.maximum(dist, 1e-12))
+        alpha = np.arcsin(np.clip(sin_a, 0.0, 1.0))
+        el_q = np.arcsin(np.clip(centre_s[..., 2] / np.maximum(dist, 1e-12), -1.0, 1.0))
+        az_q = np.arctan2(centre_s[..., 1], centre_s[..., 0])
+        # 1. (slice, vehicle) pairs whose coarse window (azimuth half-width asin(sin α / cos el), widened
+        #    by the beams' offset spread) meets the slice's columns; rings within α in elevation
+        full = inside | (np.abs(el_q) + alpha >= np.pi / 2 - 1e-9)
+        half_w = np.arcsin(np.clip(sin_a / np.maximum(np.cos(el_q), 1e-12), 0.0, 1.0))
+        centre_col = (-az_q + self._off_mid) * per_rad  # fractional column of the cone's axis
+        half_col = np.where(full, C, (half_w + self._off_half) * per_rad + 1.0)
+        c0, c1 = self.slice_col_lo[:, None], self.slice_col_hi[:, None]  # (S, 1) inclusive column range
+        gap = np.abs((centre_col - (c0 + c1) / 2.0 + C / 2.0) % C - C / 2.0) - (c1 - c0) / 2.0
+        s_idx, v_idx = np.nonzero(gap <= half_col)
+        eq, a, full_p = el_q[s_idx, v_idx], alpha[s_idx, v_idx], full[s_idx, v_idx]
+        ring_lo = np.where(inside[s_idx, v_idx], 0, np.searchsorted(self._el_sorted, eq - a, side="left"))
+        ring_hi = np.where(inside[s_idx, v_idx], B - 1, np.searchsorted(self._el_sorted, eq + a, side="right") - 1)
+        # 2. per (pair, ring): the cone's exact azimuth half-width at the ring's elevation,
+        #    cos Δθ ≥ (cos α − sin el sin el_q) / (cos el cos el_q)
+        n_rings = np.maximum(ring_hi - ring_lo + 1, 0)
+        pr = np.repeat(np.arange(len(s_idx)), n_rings)
+        ring = np.arange(len(pr)) - np.repeat(np.cumsum(n_rings) - n_rings, n_rings) + ring_lo[pr]
+        el_b, eq, a = self._el_sorted[ring], eq[pr], a[pr]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            cos_dt = (np.cos(a) - np.sin(el_b) * np.sin(eq)) / (np.cos(el_b) * np.cos(eq))
+        half = np.where(full_p[pr] | (cos_dt <= -1.0), C, np.arccos(np.clip(cos_dt, -1.0, 1.0)) * per_rad + 1e-3)
+        centre = (-az_q[s_idx, v_idx][pr] + self._off[ring]) * per_rad
+        lo_s, hi_s = self.slice_col_lo[s_idx[pr]], self.slice_col_hi[s_idx[pr]]
+        centre = centre + C * np.round(((lo_s + hi_s) / 2.0 - centre) / C)  # the copy nearest the slice
+        wide = half >= C / 2.0 - (hi_s - lo_s)
+        lo = np.where(wide, lo_s, np.maximum(lo_s, np.ceil(centre - half))).astype(np.int64)
+        hi = np.where(wide, hi_s, np.minimum(hi_s, np.floor(centre + half))).astype(np.int64)
+        n_cols = np.maximum(hi - lo + 1, 0)
+        # 3. the rays: columns lo..hi of each (pair, ring)
+        trip = np.repeat(np.arange(len(lo)), n_cols)
+        col = np.arange(len(trip)) - np.repeat(np.cumsum(n_cols) - n_cols, n_cols) + lo[trip]
+        return s_idx, v_idx, col * B + ring[trip], pr[trip]
+
+    def _cast_vehicles(self, track: VehicleTrack, stamp_s: float, R_local_sensor: np.ndarray,
+                       bg: _Background) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Nearest vehicle hits that are nearer than the background.
+
+        Returns ray (w,) int64, t_m (w,) float32, vehicle index (w,) int64, cos_inc (w,) float32.
+        """
+        empty = (np.zeros(0, np.int64), np.zeros(0, np.float32), np.zeros(0, np.int64), np.zeros(0, np.float32))
+        if len(track) == 0:
+            return empty
+        V = len(track)
+        states_like = VehicleStates(0.0, track.ids, track.vtype, track.vclass, np.zeros((V, 3)), np.zeros(V),
+                                    np.zeros(V), np.zeros(V), track.dims_m[:, 0], track.dims_m[:, 1],
+                                    track.dims_m[:, 2])
+        keys = template_keys(self.templates, states_like)
+        key_names, key_of_v = np.unique(keys.astype(str), return_inverse=True)
+        scale = vehicle_scales(self.templates, states_like, keys)  # (V, 3) template → vehicle, per axis
+        lo = np.array([self.vehicles.box_lo[k] for k in keys]) * scale
+        hi = np.array([self.vehicles.box_hi[k] for k in keys]) * scale
+        box_centre_v, radius = (lo + hi) / 2.0, np.linalg.norm(hi - lo, axis=1) / 2.0
+        # bounding-sphere centres per slice in the local frame (float64 before any float32):
+        # centre + R_world_vehicle @ box centre, with R's columns forward, left, up written out
+        centre_w, heading, slope = track.poses(stamp_s + self.slice_time_s)  # (S, V, 3), (S, V), (S, V)
+        centre_l = centre_w - self.origin_world
+        ch, sh, cs, ss = np.cos(heading), np.sin(heading), np.cos(slope), np.sin(slope)
+        bx, by, bz = box_centre_v[:, 0], box_centre_v[:, 1], box_centre_v[:, 2]
+        sphere_l = centre_l + np.stack([ch * cs * bx - sh * by - ch * ss * bz,
+                                        sh * cs * bx + ch * by - sh * ss * bz,
+                                        ss * bx + cs * bz], axis=-1)
+        s_idx, v_idx, ray, pair = self._candidate_rays(sphere_l @ R_local_sensor, radius)  # row form of Rᵀp
+        if len(ray) == 0:
+            return empty
+        # rays into template frames, per active pair: o' = S⁻¹Rᵀ(0 − c), d' = S⁻¹Rᵀ R_local_sensor d_sensor
+        inv_s = 1.0 / scale[v_idx]  # (P, 3)
+        R_vw = np.swapaxes(R_world_vehicle(heading[s_idx, v_idx], slope[s_idx, v_idx]), 1, 2)  # (P, 3, 3)
+        M = ((R_vw @ R_local_sensor) * inv_s[:, :, None]).astype(np.float32).reshape(-1, 9)  # sensor → tpl
+        o_p = ((R_vw @ -centre_l[s_idx, v_idx][:, :, None])[:, :, 0] * inv_s).astype(np.float32)  # (P, 3)
+        Mr, d_s = M.take(pair, axis=0), self.dirs_sensor32[ray]
+        d_t = np.empty((len(ray), 3), np.float32)
+        for i in range(3):
+            d_t[:, i] = Mr[:, 3 * i] * d_s[:, 0] + Mr[:, 3 * i + 1] * d_s[:, 1] + Mr[:, 3 * i + 2] * d_s[:, 2]
+        o_t = o_p.take(pair, axis=0)
+        tfar = np.minimum(bg.t_m[ray], np.float32(self.spec.max_range_m))
+        veh = v_idx[pair]
+        t_hit = np.full(len(ray), np.inf, np.float32)
+        cos_inc = np.zeros(len(ray), np.float32)
+        key_of_ray = key_of_v[veh]
+        for k, name in enumerate(key_names):
+            sel = np.flatnonzero(key_of_ray == k)
+            hits = self.vehicles.cast(self.caster, name, o_t[sel], d_t[sel], tfar[sel])
+            t_hit[sel] = hits.t_m
+            # incidence: n ∝ R S⁻¹ Ng and d = R S d' in the local frame → |cos| = |Ng·d'| / |S⁻¹ Ng|
+            ng = hits.normal
+            num = np.abs(np.einsum("ij,ij->i", ng, d_t[sel]))
+            den = np.linalg.norm(ng * inv_s.astype(np.float32).take(pair[sel], axis=0), axis=1)
+            cos_inc[sel] = np.where(den > 0, num / np.maximum(den, 1e-30), 0.0)
+        hit = np.isfinite(t_hit)
+        ray, t_hit, veh, cos_inc = ray[hit], t_hit[hit], veh[hit], cos_inc[hit]
+        # nearest vehicle per ray (cones of different vehicles overlap)
+        order = np.lexsort((t_hit, ray))
+        first = np.ones(len(order), dtype=bool)
+        first[1:] = ray[order][1:] != ray[order][:-1]
+        win = order[first]
+        return ray[win], t_hit[win], veh[win], cos_inc[win]
+
+    # -- 3. the frame ---------------------------------------------------------------------------------
+    def scan(self, stamp_s: float, R_road_sensor: np.ndarray, states_t0: VehicleStates,
+             states_t1: VehicleStates) -> LidarFrame:
+        """One revolution from stamp_s lasting 1/rate_hz; vehicles at their poses at each firing time
+        (linear between states_t0 and states_t1, matched by id)."""
+        cfg, spec, rng = self.cfg, self.spec, self.rng
+        R_local_sensor = self.R_world_road @ np.asarray(R_road_sensor, dtype=np.float64)
+        bg = self._static_background(R_local_sensor)
+        track = VehicleTrack.between(states_t0, states_t1)
+        v_ray, v_t, v_idx, v_cos = self._cast_vehicles(track, stamp_s, R_local_sensor, bg)
+
+        # nearest surface per ray: background, overwritten where a vehicle is nearer
+        t_m = bg.t_m.copy()
+        t_m[v_ray] = v_t
+        valid = (t_m >= spec.min_range_m) & (t_m <= spec.max_range_m)
+        idx = np.flatnonzero(valid)
+        is_vehicle = np.zeros(len(t_m), dtype=bool)
+        is_vehicle[v_ray] = True
+        instance_all = np.full(len(t_m), -1, np.int32)
+        instance_all[v_ray] = v_idx
+        cos_all = bg.cos_inc.copy()
+        cos_all[v_ray] = v_cos
+        label = np.where(is_vehicle[idx], np.uint8(LABEL_VEHICLE), bg.label[idx]).astype(np.uint8)
+        r_true = t_m[idx]
+
+        # sensor effects, drawn in a fixed order from the one generator
+        r = r_true
+        if cfg.range_noise_m > 0:
+            r = np.maximum(r + np.float32(cfg.range_noise_m) * rng.standard_normal(len(idx), dtype=np.float32),
+                           0.0).astype(np.float32)
+        if cfg.angle_jitter_deg > 0:
+            # the reported direction deviates from the true ray (encoder/calibration noise); cast unchanged
+            sigma = np.radians(cfg.angle_jitter_deg)
+            el = self.el_rad[idx] + sigma * rng.standard_normal(len(idx))
+            az = self.az_rad[idx] + sigma * rng.standard_normal(len(idx)) / np.cos(self.el_rad[idx])
+            dirs = _unit(az, el).astype(np.float32)
+        else:
+            dirs = self.dirs_sensor32[idx]
+        keep = rng.random(len(idx), dtype=np.float32) >= cfg.dropout if cfg.dropout > 0 else None
+        fall = (INTENSITY_REF_RANGE_M / np.maximum(r_true, INTENSITY_REF_RANGE_M)) ** 2
+        intensity = np.clip(REFLECTIVITY[label] * cos_all[idx] * fall, 0.0, 1.0).astype(np.float32)
+        points = (r[:, None] * dirs).astype(np.float32)
+        time_s, ring, instance = self.ray_time_s[idx], self.ray_ring[idx], instance_all[idx]
+        if keep is not None:
+            points, time_s, ring, intensity = points[keep], time_s[keep], ring[keep], intensity[keep]
+            label, instance = label[keep], instance[keep]
+        return LidarFrame(stamp_s=float(stamp_s), points_sensor=points, time_s=time_s, ring=ring,
+                          intensity=intensity, label=label, instance=instance,
+                          vehicle_ids=np.asarray(track.ids, dtype=str) if len(track) else np.zeros(0, dtype=str))
+
+    def close(self) -> None:
+        self.caster.close()
+
+
+def _cos_incidence(normal: np.ndarray, dirs: np.ndarray) -> np.ndarray:
+    """|cos| of the angle between (unnormalised) normals and unit directions; 0 where the normal is 0."""
+    num = np.abs(np.einsum("ij,ij->i", normal, dirs))
+    den = np.linalg.norm(normal, axis=1)
+    return np.where(den > 0, num / np.maximum(den, 1e-30), 0.0).astype(np.float32)
