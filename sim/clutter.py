@@ -214,8 +214,12 @@ def _rail(line: tuple[np.ndarray, float], start: int, length_m: float, setback_m
         sides.append(np.column_stack([i[:, 0] + a, i[:, 0] + 4 + a, i[:, 0] + 4 + b]))
         sides.append(np.column_stack([i[:, 0] + a, i[:, 0] + 4 + b, i[:, 0] + b]))
     last = 4 * (k - 1)
-    caps = np.array([[0, 2, 1], [0, 3, 2], [last, last + 1, last + 2], [last, last + 2, last + 3]])
+    caps = np.array([[0, 1, 2], [0, 2, 3], [last, last + 2, last + 1], [last, last + 3, last + 2]])
     f = np.vstack(sides + [caps])
+    # outward winding whichever side of the road the rail is on (the signed volume is positive)
+    local = v - v.mean(axis=0)
+    if np.linalg.det(local[f]).sum() < 0:
+        f = f[:, ::-1]
     return v, f
 
 

@@ -183,6 +183,16 @@ def test_clutter_follows_ground(graded_net):
         assert (v[:, 2] - ground).min() > -0.5
 
 
+def test_clutter_objects_closed_and_outward(bent_net):
+    cl = _clutter(bent_net, 1.0, 4)
+    for i in range(len(cl.kinds)):
+        f = cl.faces[cl.face_object == i]
+        used = np.unique(f)
+        obj = trimesh.Trimesh(cl.vertices_world[used], np.searchsorted(used, f), process=False)
+        assert obj.is_watertight and obj.is_winding_consistent
+        assert obj.volume > 0  # normals point out (guard rails on either side of the road)
+
+
 def test_ear_clip_non_convex():
     poly = np.array([[0, 0], [4, 0], [4, 1], [1, 1], [1, 3], [0, 3], [0, 0]], float)  # L-shape, closed
     tri = ear_clip(poly)
