@@ -106,17 +106,21 @@ class RoadSurface:
     lane's end, along its grade)."""
 
     def __init__(self, lanes: list[Lane], step_m: float = SAMPLE_STEP_M):
-        pts, hw, same_next = [], [], []
+        pts, hw, same_next, reach = [], [], [], []
         for lane in lanes:
             p = densify(lane.centre_world, step_m)
             pts.append(p)
             hw.append(np.full(len(p), lane.width_m / 2))
+            # internal lanes are short and can be steep (netconvert joins z over a few metres): no z
+            # extrapolation past their ends
+            reach.append(np.full(len(p), 0.0 if lane.internal else _Z_EXTRAPOLATE_M))
             nxt = np.ones(len(p), dtype=bool)
             nxt[-1] = False  # the last sample of a lane has no segment after it
             same_next.append(nxt)
         self.points = np.vstack(pts) if pts else np.zeros((0, 3))
         self.half_width_m = np.concatenate(hw) if hw else np.zeros(0)
         self._same_next = np.concatenate(same_next) if same_next else np.zeros(0, dtype=bool)
+        self._z_reach_m = np.concatenate(reach) if reach else np.zeros(0)
         self._tree = cKDTree(self.points[:, :2]) if len(self.points) else None
 
     def query(self, xy: np.ndarray, k: int = 6) -> tuple[np.ndarray, np.ndarray]:
@@ -140,9 +144,9 @@ class RoadSurface:
             t = np.clip(t_raw, 0, 1)
             foot = A + t[..., None] * (B - A)
             d = np.hypot(*(xy[:, None, :] - foot[..., :2]).transpose(2, 0, 1))
-            # z continues the lane's grade past its end (up to _Z_EXTRAPOLATE_M): junction corners and
-            # terrain beyond a lane end stay on the road's plane
-            reach = _Z_EXTRAPOLATE_M / np.sqrt(ab2)
+            # z continues the lane's grade past its end (up to _Z_EXTRAPOLATE_M, not for internal lanes):
+            # junction corners and terrain beyond a lane end stay on the road's plane
+            reach = self._z_reach_m[a_idx] / np.sqrt(ab2)
             z_lane = A[..., 2] + np.clip(t_raw, -reach, 1 + reach) * (B[..., 2] - A[..., 2])
             hw = np.where(t < 0.5, self.half_width_m[a_idx], self.half_width_m[a_idx + 1])
             signed = np.where(valid, d - hw, np.inf)
@@ -155,8 +159,8 @@ class RoadSurface:
 
 
 def _lane_ribbon(lane: Lane) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Triangulated lane surface: vertices (2k, 3) (left, right pairs), faces (2(k-1), 3) counter-clockwise
-    seen from above, and the centre (k-1, 2) of each quad (for clipping, one entry per face pair)."""
+    """Triangulated lane surface: vertices (2k, 3) (left, right pairs), faces (F, 3) counter-clockwise seen
+    from above (F ≤ 2(k-1)), and for each face the centre (F, 2) of its quad (for clipping)."""
     c = densify(lane.centre_world, RIBBON_STEP_M)
     left, right = offset_polyline(c, lane.width_m / 2), offset_polyline(c, -lane.width_m / 2)
     k = len(c)
@@ -165,7 +169,11 @@ def _lane_ribbon(lane: Lane) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     i = np.arange(k - 1)
     L0, R0, L1, R1 = 2 * i, 2 * i + 1, 2 * i + 2, 2 * i + 3
     faces = np.column_stack([L0, R0, R1, L0, R1, L1]).reshape(-1, 3)
-    return verts, faces, (c[:-1, :2] + c[1:, :2]) / 2
+    # where a lane bends tighter than its half width the inner offset folds back: its faces turn upside
+    # down (and lie over the lane's own surface); they are dropped, the pair's flag with them
+    tri = verts[faces]
+    up = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])[:, 2] > 0
+    return verts, faces[up], np.repeat((c[:-1, :2] + c[1:, :2]) / 2, 2, axis=0)[up]
 
 
 def ear_clip(poly_xy: np.ndarray) -> np.ndarray:
@@ -217,7 +225,7 @@ def _road_mesh(lanes: list[Lane], junctions: list[np.ndarray], surface: RoadSurf
     for lane in lanes:
         v, f, quad_xy = _lane_ribbon(lane)
         if focus_xy is not None:
-            f = f[np.repeat(np.hypot(*(quad_xy - focus_xy).T) <= radius_m, 2)]
+            f = f[np.hypot(*(quad_xy - focus_xy).T) <= radius_m]
         verts.append(v)
         faces.append(f + n)
         n += len(v)

@@ -138,6 +138,22 @@ def test_nothing_covers_the_road(which, graded_net, bent_net):
     assert (_down_first(road_only, scene.vertices_world[clutter_v, :2])[0] < 0).all()
 
 
+def test_road_and_terrain_face_up(bent_net):
+    scene = build_static_scene(bent_net, EnvironmentConfig(terrain=True, clutter=0.0), np.random.default_rng(0))
+    tri = scene.vertices_world[scene.faces]
+    normal = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    area2 = np.linalg.norm(normal, axis=1)
+    ok = area2 > 1e-9  # ignore slivers
+    assert ok.mean() > 0.99
+    up = normal[ok, 2] / area2[ok]
+    road = scene.face_label[ok] == LABEL_ROAD
+    assert (up > 0).all()  # counter-clockwise from above: no folded (upside-down) faces at tight bends
+    assert (up[road] > 0.9).all()  # the road is nearly level (≤ 26°; this net climbs ≤ 19 % in the bend)
+    # terrain follows the nearest road: where two climbing roads diverge (outside the bend) it forms a
+    # ridge, steep over one cell; elsewhere it is as level as the roads
+    assert (up[~road] > 0.9).mean() > 0.99
+
+
 def _clutter(net: Path, density: float, seed: int, focus_xy=None, radius_m=250.0):
     lanes, _ = read_net(net)
     return build_clutter(lanes, RoadSurface(lanes), density, np.random.default_rng(seed), focus_xy, radius_m)
