@@ -1,0 +1,105 @@
+"""The calibrator contract: what a calibrator is given (`Scan`), what it returns (`Estimate`), the
+`Calibrator` protocol and the one error type of bad configuration (`CalibConfigError`).
+
+Frames and angles follow DESIGN.md: `R` is R_road_sensor (p_road = R p_sensor), Euler intrinsic Z-Y-X,
+R = Rz(yaw) Ry(pitch) Rx(roll); the rows of R are the road axes X, Y, Z in sensor coordinates.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Protocol, runtime_checkable
+
+import numpy as np
+
+
+class CalibConfigError(ValueError):
+    """A calibrator name, parameter key or parameter value is not allowed (one-line message)."""
+
+
+@dataclass(frozen=True)
+class Scan:
+    """One LiDAR frame, everything in the sensor frame.
+
+    points   : (n, 3) float32, sensor frame, metres (NaN/Inf rows are dropped and counted)
+    time     : (n,) float32, seconds since the frame's first firing
+    stamp    : float, the frame's start time, seconds (must not go backwards)
+    ring     : optional (n,) int, beam index; without it beams are found from the elevation
+    instance : optional (n,) int, vehicle index, -1 static — read ONLY by the oracle mode (ablation)
+    """
+
+    points: np.ndarray
+    time: np.ndarray
+    stamp: float
+    ring: np.ndarray | None = None
+    instance: np.ndarray | None = None
+
+
+@dataclass(frozen=True)
+class Diagnostics:
+    """What a recorder can draw for one frame; all geometry in the sensor frame, metres.
+
+    ground_normal      : (3,) float64 unit normal of the road plane (n·p + d = 0), or None before the first fit
+    ground_d           : float, plane offset, metres (nan-free; 0.0 before the first fit)
+    ground_inliers     : (k, 3) float32, a subsample (<= max_diag_points) of the last fit's inliers
+    foreground         : (f, 3) float32, a subsample of this frame's foreground points
+    track_ids          : (t,) int64, ids of the confirmed live tracks
+    track_positions    : (t, 3) float64, their filtered positions (the tracked point, on the road plane)
+    trajectories       : the last few finished RTS-smoothed trajectories, each (m, 3) float64
+    directions         : (v, 3) float64, the last few per-vehicle unit travel directions (folded)
+    events             : flags raised in this frame, e.g. "mount change detected", "background relearn"
+    dropped_points     : non-finite or out-of-range points dropped from this scan
+    n_points, n_foreground, n_clusters : counts of this frame
+    background_ready   : the static background model is learned
+    """
+
+    ground_normal: np.ndarray | None = None
+    ground_d: float = 0.0
+    ground_inliers: np.ndarray = field(default_factory=lambda: np.zeros((0, 3), np.float32))
+    foreground: np.ndarray = field(default_factory=lambda: np.zeros((0, 3), np.float32))
+    track_ids: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
+    track_positions: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+    trajectories: tuple[np.ndarray, ...] = ()
+    directions: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+    events: tuple[str, ...] = ()
+    dropped_points: int = 0
+    n_points: int = 0
+    n_foreground: int = 0
+    n_clusters: int = 0
+    background_ready: bool = False
+
+
+@dataclass(frozen=True)
+class Estimate:
+    """The calibrator's answer after a frame.
+
+    ready           : enough evidence (ground plane + min_vehicles directions) for a trustworthy estimate
+    R               : (3, 3) float64 R_road_sensor; identity before the first estimate (never NaN)
+    roll_deg, pitch_deg, yaw_deg : Euler angles of R, Z-Y-X intrinsic, degrees
+    vehicles_fitted : vehicles whose direction was accepted since the start (or the last mount change)
+    uncertainty_deg : 1-sigma angular uncertainty of R, degrees (180.0 before the first estimate)
+    oracle          : True when detections came from ground-truth instance labels (ablation only)
+    """
+
+    ready: bool
+    R: np.ndarray
+    roll_deg: float
+    pitch_deg: float
+    yaw_deg: float
+    vehicles_fitted: int
+    uncertainty_deg: float
+    diagnostics: Diagnostics
+    name: str = ""
+    oracle: bool = False
+    stamp: float = 0.0
+
+
+@runtime_checkable
+class Calibrator(Protocol):
+    """An online calibrator: one `update` per frame, in time order."""
+
+    name: str
+
+    def update(self, scan: Scan) -> Estimate: ...
+
+    def reset(self) -> None: ...

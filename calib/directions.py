@@ -1,0 +1,184 @@
+"""Travel directions: one per finished vehicle from its smoothed trajectory, and their statistics → X.
+
+Per vehicle: the principal axis (total least squares line) of the smoothed positions, signed by the net
+motion; its span and its RMS off-line residual (a lane change shows as metres of residual and is refused).
+Statistics: a weighted mean of unit vectors folded onto one hemisphere (two-way traffic gives the same
+line with opposite signs), weight = span² (a line's angular error falls with its length), after a gate
+against the current estimate (a robust mean: outliers are counted, not averaged). State is bounded:
+running sums and the last few vectors. Directions tracked with a coarser X are superseded by better
+ones (generations, see DirectionStats).
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class VehicleDirection:
+    direction: np.ndarray  # (3,) unit, sensor frame, sign of travel
+    span_m: float
+    rms_m: float
+    speed_mps: float
+
+
+def _line(positions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Total least squares line: (centre (3,), unit axis (3,), perpendicular offsets (m, 3))."""
+    c = positions.mean(axis=0)
+    _, _, vt = np.linalg.svd(positions - c, full_matrices=False)
+    u = vt[0]
+    rel = positions - c
+    return c, u, rel - np.outer(rel @ u, u)
+
+
+def track_direction(positions: np.ndarray, times: np.ndarray) -> VehicleDirection | None:
+    """positions : (m, 3) float64 sensor frame, metres; times : (m,) s. None with fewer than 3 positions.
+
+    The line is refitted once without positions off it by more than 3 robust sigmas (floor 2 cm): the
+    ends of a track are often a vehicle half inside the field of view, whose tracked point is off.
+    """
+    if positions.shape[0] < 3:
+        return None
+    _, u, off = _line(positions)
+    dist = np.linalg.norm(off, axis=1)
+    keep = dist <= max(3.0 * 1.4826 * float(np.median(dist)), 0.02)
+    if np.count_nonzero(keep) >= 3:
+        _, u, off = _line(positions[keep])
+        positions, times = positions[keep], times[keep]
+    net = positions[-1] - positions[0]
+    if net @ u < 0:
+        u = -u
+    s = (positions - positions.mean(axis=0)) @ u
+    duration = max(float(times[-1] - times[0]), 1e-9)
+    return VehicleDirection(
+        direction=u,
+        span_m=float(s.max() - s.min()),
+        rms_m=float(np.sqrt(np.mean(np.einsum("ij,ij->i", off, off)))),
+        speed_mps=float(np.linalg.norm(net) / duration),
+    )
+
+
+def angle_deg(a: np.ndarray, b: np.ndarray) -> float:
+    """Angle between unit vectors a and b, degrees."""
+    return float(np.degrees(np.arctan2(np.linalg.norm(np.cross(a, b)), a @ b)))
+
+
+class DirectionStats:
+    """Folded, weighted statistics of per-vehicle directions (bounded state: sums per generation).
+
+    The near-side tracked point is taken across the current X estimate, so a vehicle tracked while the
+    estimate was off by ε carries a small error of order ε·length/span. Each vehicle is tagged with a
+    generation: 0 for bootstrap tracks (no X yet), else 1 + the generation of the estimate it was tracked
+    with (capped at `generations`). The estimate uses the highest generation with ≥ min_vehicles vehicles
+    and everything above it, so early, coarser directions are superseded as soon as better ones exist.
+    """
+
+    def __init__(self, min_vehicles: int, gate_deg: float, keep_last: int = 32, generations: int = 3) -> None:
+        self.min_vehicles = min_vehicles
+        self.gate_deg = gate_deg
+        self.keep_last = keep_last
+        self.generations = generations
+        self.reset()
+
+    def reset(self) -> None:
+        g = self.generations + 1
+        self._sum = np.zeros((g, 3))
+        self._w = np.zeros(g)
+        self._w2 = np.zeros(g)
+        self._n = np.zeros(g, np.int64)
+        self.recent: deque = deque(maxlen=self.keep_last)  # (direction, weight, residual_deg, gen, accepted)
+        self.outliers = 0
+
+    @property
+    def generation(self) -> int:
+        """Generation of the current estimate (-1 without one)."""
+        enough = np.flatnonzero(self._n >= self.min_vehicles)
+        if enough.size:
+            return int(enough[-1])
+        have = np.flatnonzero(self._n > 0)
+        return int(have[-1]) if have.size else -1
+
+    def next_generation(self) -> int:
+        """Generation of a vehicle tracked with the current estimate."""
+        g = self.generation
+        return 0 if g < 0 else min(g + 1, self.generations)
+
+    def _sel(self) -> slice:
+        g = self.generation
+        return slice(max(g, 0), None) if self._n[max(g, 0):].sum() >= self.min_vehicles else slice(0, None)
+
+    @property
+    def count(self) -> int:
+        """Vehicles in the current mean."""
+        return int(self._n[self._sel()].sum())
+
+    @property
+    def fitted(self) -> int:
+        """Vehicles accepted since the last reset, all generations."""
+        return int(self._n.sum())
+
+    def mean(self) -> np.ndarray | None:
+        """(3,) unit X in the sensor frame, positive sensor-x component; None without vehicles."""
+        sl = self._sel()
+        s = self._sum[sl].sum(axis=0)
+        norm = np.linalg.norm(s)
+        if self._n[sl].sum() == 0 or norm == 0:
+            return None
+        x = s / norm
+        return x if x[0] >= 0 else -x
+
+    def spread_deg(self) -> float:
+        """1-sigma angular standard error of the mean, degrees (resultant length, effective count)."""
+        sl = self._sel()
+        w, w2 = self._w[sl].sum(), self._w2[sl].sum()
+        if w <= 0:
+            return 180.0
+        rbar = min(np.linalg.norm(self._sum[sl].sum(axis=0)) / w, 1.0)
+        return float(np.degrees(np.sqrt(2.0 * (1.0 - rbar) / (w * w / w2))))
+
+    def residual_deg(self, direction: np.ndarray, normal: np.ndarray) -> float | None:
+        """Signed angle (about the road normal) from the current mean to a folded direction."""
+        x = self.mean()
+        if x is None:
+            return None
+        d = direction if direction @ x >= 0 else -direction
+        mag = angle_deg(x, d)
+        return mag if np.cross(x, d) @ normal >= 0 else -mag
+
+    def _put(self, d: np.ndarray, w: float, gen: int) -> None:
+        self._sum[gen] += w * d
+        self._w[gen] += w
+        self._w2[gen] += w * w
+        self._n[gen] += 1
+
+    def add(self, vd: VehicleDirection, gen: int, normal: np.ndarray) -> tuple[bool, float | None]:
+        """Fold, gate and accumulate one vehicle. Returns (accepted, signed residual in degrees)."""
+        gen = int(min(max(gen, 0), self.generations))
+        ref = self.mean()
+        ref = np.array([1.0, 0.0, 0.0]) if ref is None else ref
+        d = vd.direction if vd.direction @ ref >= 0 else -vd.direction
+        res = self.residual_deg(d, normal)
+        accepted = res is None or self.count < self.min_vehicles or abs(res) <= self.gate_deg
+        w = vd.span_m**2
+        if accepted:
+            self._put(d, w, gen)
+        else:
+            self.outliers += 1
+        self.recent.append((d, w, res, gen, accepted))
+        return accepted, res
+
+    def reseed(self, entries: list) -> None:
+        """Start again from a few (direction, weight, ...) entries (after a mount change), as bootstrap."""
+        self.reset()
+        for d, w, *_ in entries:
+            self._put(d, w, 0)
+            self.recent.append((d, w, None, 0, True))
+
+    def recent_directions(self) -> np.ndarray:
+        """(k, 3) the last few folded directions."""
+        if not self.recent:
+            return np.zeros((0, 3))
+        return np.array([e[0] for e in self.recent])

@@ -1,0 +1,103 @@
+"""Parameters of the Wen et al. 2023 calibrator: defaults in code, each with its allowed range, and strict
+validation of user overrides (unknown key, wrong type or out-of-range value → `CalibConfigError`)."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, fields, replace
+from typing import Any
+
+from calib.api import CalibConfigError
+
+
+def _p(default: Any, lo: float | None = None, hi: float | None = None) -> Any:
+    return field(default=default, metadata={"lo": lo, "hi": hi})
+
+
+@dataclass(frozen=True)
+class Wen2023Params:
+    oracle: bool = _p(False)  # ablation: detections from Scan.instance instead of the background model
+    seed: int = _p(0, 0, 2**63 - 1)  # RANSAC's numpy Generator seed
+    # background / foreground
+    background_frames: int = _p(20, 1, 10000)  # [frames] learned before detection starts
+    background_margin_m: float = _p(0.3, 0.01, 10.0)  # [m] closer than the background by this → moving
+    background_change_fraction: float = _p(0.05, 0.001, 1.0)  # share of points farther than the background → relearn
+    azimuth_bins: int = _p(0, 0, 65536)  # columns of the range image; 0 = learned from the first frame
+    min_range_m: float = _p(0.5, 0.0, 100.0)  # [m] nearer points (housing, pole) are ignored
+    max_range_m: float = _p(150.0, 1.0, 2000.0)  # [m] farther points are ignored
+    # detection
+    cluster_voxel_m: float = _p(0.6, 0.05, 5.0)  # [m] voxel edge of the 26-connected clustering
+    cluster_along_voxel_m: float = _p(2.5, 0.05, 20.0)  # [m] voxel length along the road once X is known
+    cluster_min_points: int = _p(8, 1, 1000000)
+    cluster_max_extent_m: float = _p(30.0, 0.5, 500.0)  # [m] larger clusters are not vehicles
+    # tracking
+    gate_chi2: float = _p(16.27, 0.1, 1000.0)  # Mahalanobis² gate (3 dof, 99.9 %)
+    meas_sigma_m: float = _p(0.15, 0.001, 10.0)  # [m] tracked-point measurement noise
+    accel_sigma_mps2: float = _p(4.0, 0.01, 100.0)  # [m/s²] white-noise acceleration of the CV model
+    init_speed_sigma_mps: float = _p(25.0, 0.1, 300.0)  # [m/s] velocity prior of a new track
+    max_misses: int = _p(3, 0, 1000)  # frames without a detection before a track ends
+    min_hits: int = _p(3, 1, 100000)  # detections before a track is confirmed
+    max_track_steps: int = _p(1500, 10, 1000000)  # history bound of one track (oldest dropped)
+    # direction statistics
+    min_track_span_m: float = _p(20.0, 0.1, 10000.0)  # [m] shorter (or stationary) tracks are not fitted
+    min_track_detections: int = _p(5, 3, 100000)  # measurements a fitted track must have
+    min_speed_mps: float = _p(2.0, 0.0, 200.0)  # [m/s]
+    straightness_max_m: float = _p(0.1, 0.001, 100.0)  # [m] RMS off-line residual; lane changers fail it
+    dir_gate_deg: float = _p(2.0, 0.01, 90.0)  # [deg] directions farther from the estimate are outliers
+    min_vehicles: int = _p(3, 1, 100000)  # fitted vehicles before `ready`
+    x_in_plane: bool = _p(True)  # project X onto the road plane (False: the paper's literal Z = X × Y)
+    # ground
+    ransac_iterations: int = _p(100, 1, 100000)  # K
+    ransac_threshold_m: float = _p(0.1, 0.001, 10.0)  # [m] inlier distance
+    ransac_points: int = _p(4000, 10, 10000000)  # background subsample per fit
+    ground_every_n_frames: int = _p(5, 1, 100000)
+    ground_max_range_m: float = _p(60.0, 1.0, 2000.0)  # [m] ground fit uses nearer background points
+    max_tilt_deg: float = _p(45.0, 0.0, 89.0)  # [deg] steeper planes are never the road
+    # adaptation (mount changes)
+    ground_jump_deg: float = _p(0.3, 0.01, 45.0)  # [deg] normal change that signals a mount change
+    bump_dir_deg: float = _p(0.5, 0.01, 45.0)  # [deg] direction residual that votes for a mount change
+    bump_window: int = _p(5, 2, 1000)  # last vehicles looked at
+    bump_votes: int = _p(4, 1, 1000)  # of which this many, same sign, trigger a mount change
+    max_diag_points: int = _p(5000, 0, 10000000)
+
+    @classmethod
+    def from_overrides(cls, **overrides: Any) -> Wen2023Params:
+        """Defaults with `overrides` applied; raises CalibConfigError on an unknown key or bad value."""
+        spec = {f.name: f for f in fields(cls)}
+        for key, value in overrides.items():
+            if key not in spec:
+                raise CalibConfigError(
+                    f"calibrator.{key}: unknown parameter; allowed: {', '.join(sorted(spec))}"
+                )
+            f = spec[key]
+            lo, hi = f.metadata["lo"], f.metadata["hi"]
+            kind = type(f.default)
+            if kind is bool:
+                ok = isinstance(value, bool)
+                allowed = "true or false"
+            elif kind is int:
+                ok = isinstance(value, int) and not isinstance(value, bool) and lo <= value <= hi
+                allowed = f"an integer in [{lo}, {hi}]"
+            else:
+                ok = (
+                    isinstance(value, (int, float))
+                    and not isinstance(value, bool)
+                    and math.isfinite(value)
+                    and lo <= value <= hi
+                )
+                allowed = f"a number in [{lo}, {hi}]"
+            if not ok:
+                raise CalibConfigError(f"calibrator.{key} = {value!r} is not allowed; expected {allowed}")
+        params = replace(cls(), **{k: (float(v) if type(spec[k].default) is float else v)
+                                   for k, v in overrides.items()})
+        if params.bump_votes > params.bump_window:
+            raise CalibConfigError(
+                f"calibrator.bump_votes = {params.bump_votes} is not allowed; expected <= bump_window "
+                f"({params.bump_window})"
+            )
+        if params.min_range_m >= params.max_range_m:
+            raise CalibConfigError(
+                f"calibrator.min_range_m = {params.min_range_m} is not allowed; expected < max_range_m "
+                f"({params.max_range_m})"
+            )
+        return params

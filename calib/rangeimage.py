@@ -1,0 +1,105 @@
+"""Range-image geometry of a spinning LiDAR: azimuth, beam (ring) and column of every point.
+
+A roadside sensor fires the same pattern every revolution, so each point maps to one pixel (ring, column)
+of a fixed image. The column count and each ring's azimuth phase (beams may carry azimuth offsets) are
+learned from the data; without a ring index the beams are found from the elevations, which range noise
+does not change (noise acts along the ray).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+_TWO_PI = 2.0 * np.pi
+_LUT_CELLS = 1 << 18  # diamond-angle lookup cells over [0, 4): ≤ 3e-5 rad azimuth error
+_LUT = None
+
+
+def _diamond_lut() -> np.ndarray:
+    global _LUT
+    if _LUT is None:
+        dia = (np.arange(_LUT_CELLS) + 0.5) * (4.0 / _LUT_CELLS)
+        # diamond angle D ∈ [0, 4) ↔ the point (x, y) = (1 - D, D) on the first edge, rotated per quadrant
+        q = np.floor(dia)
+        f = dia - q
+        _LUT = (np.arctan2(f, 1.0 - f) + q * (np.pi / 2)).astype(np.float32)
+    return _LUT
+
+
+def azimuth_rad(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """(n,) float32 azimuth in [0, 2π) of sensor-frame (x, y); a table-driven atan2, 3× faster than
+    np.arctan2 on float32 and within 3e-5 rad of it."""
+    ax, ay = np.abs(x), np.abs(y)
+    s = ax + ay
+    s[s == 0] = 1.0
+    t = ay / s  # ∈ [0, 1]: position along the quadrant's diamond edge
+    # quadrant by signs; within a quadrant the diamond coordinate runs counter-clockwise
+    neg_x, neg_y = x < 0, y < 0
+    d = np.where(neg_x, 2.0 - t, t)
+    d = np.where(neg_y, 4.0 - d, d)
+    idx = (d * (_LUT_CELLS / 4.0)).astype(np.int32)
+    np.clip(idx, 0, _LUT_CELLS - 1, out=idx)
+    return _diamond_lut()[idx]
+
+
+class BeamTable:
+    """Beams from elevations: sorted distinct sin(elevation) values of one frame, nearest-beam lookup."""
+
+    def __init__(self, sin_elev: np.ndarray, gap: float = 3e-4):
+        """sin_elev : (n,) float, z / range of one frame's points; `gap` separates two beams."""
+        s = np.sort(sin_elev.astype(np.float64))
+        if s.size == 0:
+            self.centres = np.zeros(1)
+        else:
+            starts = np.flatnonzero(np.concatenate([[True], np.diff(s) > gap]))
+            self.centres = np.add.reduceat(s, starts) / np.diff(np.append(starts, s.size))
+        mids = (self.centres[1:] + self.centres[:-1]) / 2.0
+        grid = (np.arange(1 << 16) + 0.5) * (2.0 / (1 << 16)) - 1.0
+        self._lut = np.searchsorted(mids, grid).astype(np.int32)
+
+    @property
+    def n_beams(self) -> int:
+        return int(self.centres.size)
+
+    def ring(self, sin_elev: np.ndarray) -> np.ndarray:
+        """(n,) int32 beam index of each point."""
+        idx = ((sin_elev + 1.0) * ((1 << 16) / 2.0)).astype(np.int32)
+        np.clip(idx, 0, (1 << 16) - 1, out=idx)
+        return self._lut[idx]
+
+
+def column_spacing_rad(az: np.ndarray, ring: np.ndarray) -> float:
+    """Azimuth step between adjacent columns: the median gap between azimuth-sorted returns of one ring
+    (most neighbours are adjacent columns; dropouts give multiples and do not move the median)."""
+    order = np.lexsort((az, ring))
+    a, r = az[order], ring[order]
+    gaps = np.diff(a)
+    gaps = gaps[(np.diff(r) == 0) & (gaps > 1e-5)]
+    if gaps.size == 0:
+        return _TWO_PI / 1024.0
+    return float(np.median(gaps))
+
+
+class ColumnModel:
+    """Column of a point: round((az - phase[ring]) / step) mod columns, with each ring's phase learned as
+    the circular mean of its azimuths modulo the step."""
+
+    def __init__(self, columns: int, n_rings: int):
+        self.columns = int(columns)
+        self.step = _TWO_PI / self.columns
+        self._cs = np.zeros((n_rings, 2))
+        self.phase = np.zeros(n_rings, np.float32)
+
+    def learn(self, az: np.ndarray, ring: np.ndarray) -> None:
+        """Accumulate phase evidence from one frame's azimuths (float32 rad) and rings (int)."""
+        ang = az.astype(np.float64) * self.columns  # = 2π (az / step): the phase as an angle
+        n = self._cs.shape[0]
+        self._cs[:, 0] += np.bincount(ring, np.cos(ang), minlength=n)[:n]
+        self._cs[:, 1] += np.bincount(ring, np.sin(ang), minlength=n)[:n]
+        self.phase = (np.arctan2(self._cs[:, 1], self._cs[:, 0]) / self.columns).astype(np.float32)
+
+    def column(self, az: np.ndarray, ring: np.ndarray) -> np.ndarray:
+        """(n,) int32 column index."""
+        c = np.rint((az - self.phase[ring]) * (1.0 / self.step)).astype(np.int32)
+        c %= self.columns
+        return c

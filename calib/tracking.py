@@ -1,0 +1,221 @@
+"""Multi-vehicle tracking: one filterpy KalmanFilter (constant velocity, 3-D) per track, Mahalanobis gating,
+Hungarian assignment (scipy linear_sum_assignment), birth and death, and an RTS smoother over a finished
+track (the paper's KF-smoothed trajectory).
+
+Each detection carries its own time (the mean firing time of its points within the revolution), and
+every prediction goes to that time: a vehicle seen early in a sweep and one seen late are each compared
+with where their track is at that instant, which removes the rotating sensor's motion skew.
+"""
+
+from __future__ import annotations
+
+import itertools
+from collections import deque
+from dataclasses import dataclass
+
+import numpy as np
+from filterpy.kalman import KalmanFilter
+from scipy.optimize import linear_sum_assignment
+
+from calib.detection import Detections
+
+_H = np.hstack([np.eye(3), np.zeros((3, 3))])
+_BIG = 1e12
+_CROSS_SPEED_VAR = 2.0**2  # (m/s)², sideways speed prior of a new track once the road direction is known
+
+
+def cv_F(dt: float) -> np.ndarray:
+    """(6, 6) constant-velocity transition for state [p (3), v (3)], dt seconds."""
+    return np.kron(np.array([[1.0, dt], [0.0, 1.0]]), np.eye(3))
+
+
+def cv_Q(dt: float, accel_var: float) -> np.ndarray:
+    """(6, 6) process noise of continuous white acceleration (variance accel_var, (m/s²)²) over dt;
+    composes exactly over split intervals, so missed frames need no special case."""
+    return accel_var * np.kron(np.array([[dt**3 / 3, dt**2 / 2], [dt**2 / 2, dt]]), np.eye(3))
+
+
+@dataclass(frozen=True)
+class FinishedTrack:
+    """A track that ended. positions : (m, 3) float64 RTS-smoothed, sensor frame, metres; times : (m,) s."""
+
+    track_id: int
+    positions: np.ndarray
+    velocities: np.ndarray
+    times: np.ndarray
+    mode: str  # "nearest" (bootstrap tracked point) or "near_side"
+    gen: int  # generation of the X estimate it was tracked with (DirectionStats)
+
+
+class Track:
+    def __init__(self, track_id: int, z: np.ndarray, t: float, mode: str, params,
+                 u: np.ndarray | None = None, truncated: bool = False, gen: int = 0) -> None:
+        self.id = track_id
+        self.mode = mode
+        self.gen = gen
+        self.kf = KalmanFilter(dim_x=6, dim_z=3)
+        self.kf.x = np.concatenate([z, np.zeros(3)])
+        self.kf.P = np.diag([params.meas_sigma_m**2] * 3 + [params.init_speed_sigma_mps**2] * 3)
+        if u is not None:  # vehicles move along the road: a wide speed prior along u only
+            along = np.outer(u, u)
+            self.kf.P[3:, 3:] = params.init_speed_sigma_mps**2 * along + _CROSS_SPEED_VAR * (np.eye(3) - along)
+        self.kf.H = _H.copy()
+        self.kf.R = np.eye(3) * params.meas_sigma_m**2
+        self.t = t
+        self.hits = 1
+        self.misses = 0
+        self.params = params
+        self.P0 = self.kf.P.copy()
+        n = params.max_track_steps
+        self.zs: deque = deque([np.asarray(z, float).copy()], maxlen=n)  # measurements (bounded)
+        self.ts: deque = deque([t], maxlen=n)
+        self.cut: deque = deque([truncated], maxlen=n)  # the field of view cut the vehicle
+
+    def gate(self, z: np.ndarray, t: np.ndarray, accel_var: float) -> np.ndarray:
+        """(m,) squared Mahalanobis distances of measurements z (m, 3) at times t (m,) to the prediction."""
+        dt = t - self.t
+        x, P = self.kf.x, self.kf.P
+        pred = x[:3] + dt[:, None] * x[3:]
+        Ppp, Ppv, Pvv = P[:3, :3], P[:3, 3:], P[3:, 3:]
+        S = (
+            Ppp
+            + dt[:, None, None] * (Ppv + Ppv.T)
+            + (dt**2)[:, None, None] * Pvv
+            + (accel_var * np.abs(dt) ** 3 / 3)[:, None, None] * np.eye(3)
+            + self.kf.R
+        )
+        innov = z - pred
+        return np.einsum("ij,ij->i", innov, np.linalg.solve(S, innov[..., None])[..., 0])
+
+    def update(self, z: np.ndarray, t: float, accel_var: float, truncated: bool = False) -> None:
+        dt = max(t - self.t, 0.0)
+        F, Q = cv_F(dt), cv_Q(dt, accel_var)
+        self.kf.predict(F=F, Q=Q)
+        self.kf.update(z)
+        self.t = t
+        self.hits += 1
+        self.misses = 0
+        self.zs.append(np.asarray(z, float).copy())
+        self.ts.append(t)
+        self.cut.append(truncated)
+
+    def smoothed(self) -> FinishedTrack:
+        """The track's measurements, off-side ones dropped (`near_side_inliers`), filtered again with the
+        same constant-velocity KalmanFilter and RTS-smoothed."""
+        zs, ts = np.array(self.zs), np.array(self.ts)
+        whole = ~np.array(self.cut)
+        if np.count_nonzero(whole) >= 3:
+            zs, ts = zs[whole], ts[whole]
+        keep = near_side_inliers(zs)
+        zs, ts = zs[keep], ts[keep]
+        accel_var = self.params.accel_sigma_mps2**2
+        kf = KalmanFilter(dim_x=6, dim_z=3)
+        kf.x = np.concatenate([zs[0], np.zeros(3)])
+        kf.P, kf.H, kf.R = self.P0.copy(), _H.copy(), self.kf.R.copy()
+        n = zs.shape[0]
+        Xs, Ps = np.empty((n, 6)), np.empty((n, 6, 6))
+        Fs, Qs = np.empty((n, 6, 6)), np.empty((n, 6, 6))
+        Xs[0], Ps[0], Fs[0], Qs[0] = kf.x, kf.P, np.eye(6), np.zeros((6, 6))
+        for k in range(1, n):
+            dt = max(ts[k] - ts[k - 1], 0.0)
+            Fs[k], Qs[k] = cv_F(dt), cv_Q(dt, accel_var)
+            kf.predict(F=Fs[k], Q=Qs[k])
+            kf.update(zs[k])
+            Xs[k], Ps[k] = kf.x, kf.P
+        xs, _, _, _ = kf.rts_smoother(Xs, Ps, Fs, Qs)
+        return FinishedTrack(self.id, xs[:, :3], xs[:, 3:], ts, self.mode, self.gen)
+
+
+def near_side_inliers(zs: np.ndarray, iterations: int = 3) -> np.ndarray:
+    """(m,) bool: measurements on the track's near-side line.
+
+    When a frame samples no point of a vehicle's near side (far away, sparse columns), its tracked point
+    falls on the front/rear face or the roof: always farther from the sensor, never nearer. So the line is
+    fitted to the lower envelope: measurements farther out than median + 2 robust sigmas (+1 cm) of the
+    outward residuals are dropped, three times.
+    zs : (m, 3) float64 tracked points, sensor frame, metres.
+    """
+    keep = np.ones(zs.shape[0], bool)
+    if zs.shape[0] < 5:
+        return keep
+    for _ in range(iterations):
+        q = zs[keep]
+        c = q.mean(axis=0)
+        u = np.linalg.svd(q - c, full_matrices=False)[2][0]
+        rel = zs - c
+        off = rel - np.outer(rel @ u, u)
+        w = c - (c @ u) * u  # from the sensor's foot towards the line
+        w = w / max(np.linalg.norm(w), 1e-9)
+        r = off @ w  # outward residual, metres
+        med = np.median(r[keep])
+        sig = 1.4826 * np.median(np.abs(r[keep] - med))
+        new = r <= med + 2.0 * sig + 0.01
+        if np.count_nonzero(new) < 3 or np.array_equal(new, keep):
+            break
+        keep = new
+    return keep
+
+
+class Tracker:
+    """Live tracks; `step` once per frame."""
+
+    def __init__(self, params) -> None:
+        self.p = params
+        self.accel_var = params.accel_sigma_mps2**2
+        self.tracks: list[Track] = []
+        self._ids = itertools.count()
+
+    def clear(self) -> None:
+        """Drop every live track without finishing it (their data straddle a mount change)."""
+        self.tracks = []
+
+    def step(self, dets: Detections, stamp: float, u: np.ndarray | None = None, gen: int = 0
+             ) -> list[FinishedTrack]:
+        """Associate this frame's detections, update, birth, death. Returns the tracks that finished
+        (confirmed ones only), smoothed. u : (3,) current travel direction, or None; gen : its generation."""
+        t_det = stamp + dets.t_rel
+        m = dets.count
+        feats = {"nearest": dets.nearest, "near_side": dets.near_side}
+        # cost: squared Mahalanobis distance of each track's own tracked point to each detection
+        cost = np.full((len(self.tracks), m), _BIG)
+        for i, trk in enumerate(self.tracks):
+            z = feats[trk.mode] if feats[trk.mode] is not None else dets.nearest
+            if m:
+                d2 = trk.gate(z, t_det, self.accel_var)
+                cost[i] = np.where(d2 <= self.p.gate_chi2, d2, _BIG)
+        matched_trk, matched_det = set(), set()
+        if cost.size:
+            rows, cols = linear_sum_assignment(cost)
+            for i, j in zip(rows, cols):
+                if cost[i, j] < _BIG:
+                    trk = self.tracks[i]
+                    z = feats[trk.mode] if feats[trk.mode] is not None else dets.nearest
+                    trk.update(z[j], float(t_det[j]), self.accel_var, bool(dets.truncated[j]))
+                    matched_trk.add(i)
+                    matched_det.add(j)
+        # death: too many frames without a detection
+        finished, alive = [], []
+        for i, trk in enumerate(self.tracks):
+            if i not in matched_trk:
+                trk.misses += 1
+            if trk.misses > self.p.max_misses:
+                if trk.hits >= self.p.min_hits:
+                    finished.append(trk.smoothed())
+            else:
+                alive.append(trk)
+        # birth: every unmatched detection; the near-side point once a travel direction is known
+        mode = "near_side" if dets.near_side is not None else "nearest"
+        for j in range(m):
+            if j not in matched_det:
+                z = feats[mode][j]
+                alive.append(Track(next(self._ids), z, float(t_det[j]), mode, self.p, u, bool(dets.truncated[j]),
+                                   gen if mode == "near_side" else 0))
+        self.tracks = alive
+        return finished
+
+    def confirmed(self) -> tuple[np.ndarray, np.ndarray]:
+        """(ids (t,) int64, positions (t, 3) float64) of confirmed live tracks."""
+        live = [t for t in self.tracks if t.hits >= self.p.min_hits]
+        if not live:
+            return np.zeros(0, np.int64), np.zeros((0, 3))
+        return np.array([t.id for t in live], np.int64), np.array([t.kf.x[:3] for t in live])

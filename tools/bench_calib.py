@@ -1,0 +1,163 @@
+"""`roadcal bench calib`: frames per second of the calibrator's `update` on OS1-128 2048×10 frames
+(262,144 rays, ~40 moving vehicles), one core, against a plain numpy pass over the same points in the
+same run (one range-image comparison: range, azimuth, column, compare with a background image).
+
+The frames come from a small analytic range-image model (`SyntheticRoad`: a tilted ground plane,
+optional walls, box vehicles moving along the road, per-firing time, range noise) until the simulator's
+ray caster replaces it; the calibrator's tests build their scans with it too.
+
+    python -m tools.bench_calib [--frames N] [--json]
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+from dataclasses import dataclass
+
+if "numpy" not in sys.modules:  # one core: BLAS threads must be fixed before numpy loads
+    for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+        os.environ.setdefault(_var, "1")
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+
+# -- synthetic scans -------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class Vehicle:
+    """A box vehicle in the road frame (origin at the sensor, road surface at z = -height)."""
+
+    x0_m: float  # centre along road X at t = 0
+    y_m: float  # centre across (road Y, left of travel)
+    speed_mps: float  # along +X (negative: the other direction)
+    length_m: float = 4.5
+    width_m: float = 1.8
+    height_m: float = 1.5
+    lane_change_at_s: float | None = None  # start of a lateral move of lane_change_dy_m
+    lane_change_dy_m: float = 3.5
+    lane_change_s: float = 3.0
+
+    def centre(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(x, y) of the centre at times t (s), road frame, metres."""
+        x = self.x0_m + self.speed_mps * t
+        y = np.full_like(t, self.y_m)
+        if self.lane_change_at_s is not None:
+            s = np.clip((t - self.lane_change_at_s) / self.lane_change_s, 0.0, 1.0)
+            y = y + self.lane_change_dy_m * (0.5 - 0.5 * np.cos(np.pi * s))
+        return x, y
+
+
+@dataclass(frozen=True)
+class Wall:
+    """A vertical wall y = y_m (road frame) from x_min_m to x_max_m, height_m above the road."""
+
+    y_m: float
+    height_m: float = 4.0
+    x_min_m: float = -200.0
+    x_max_m: float = 200.0
+
+
+class SyntheticRoad:
+    """Scans of a spinning LiDAR mounted `height_m` above a planar road with mis-mount (roll, pitch, yaw).
+
+    Beams evenly spread over fov_deg, `columns` azimuth steps per revolution (column c fires at
+    c / (columns · rate_hz) s), range noise along each ray. R_road_sensor = Rz(yaw) Ry(pitch) Rx(roll).
+    """
+
+    def __init__(self, rpy_deg=(0.0, 0.0, 0.0), height_m=6.0, beams=32, columns=512, fov_deg=(-22.5, 22.5),
+                 rate_hz=10.0, range_noise_m=0.0, max_range_m=120.0, walls: tuple[Wall, ...] = (),
+                 rng: np.random.Generator | None = None):
+        self.set_mount(rpy_deg)
+        self.height_m, self.rate_hz, self.noise = height_m, rate_hz, range_noise_m
+        self.max_range_m, self.walls = max_range_m, walls
+        self.beams, self.columns = beams, columns
+        self.rng = rng if rng is not None else np.random.default_rng(0)
+        el = np.radians(np.linspace(fov_deg[0], fov_deg[1], beams))
+        az = 2 * np.pi * np.arange(columns) / columns
+        E, A = np.meshgrid(el, az, indexing="ij")  # (beams, columns)
+        self.dirs_sensor = np.stack([np.cos(E) * np.cos(A), np.cos(E) * np.sin(A), np.sin(E)], -1).reshape(-1, 3)
+        self.ring = np.repeat(np.arange(beams), columns)
+        self.col = np.tile(np.arange(columns), beams)
+        self.t_rel = self.col / (columns * rate_hz)
+
+    def set_mount(self, rpy_deg) -> None:
+        roll, pitch, yaw = rpy_deg
+        self.R = Rotation.from_euler("ZYX", [yaw, pitch, roll], degrees=True).as_matrix()
+
+    def frame(self, stamp: float, vehicles: list[Vehicle]) -> dict:
+        """One revolution starting at `stamp`. Returns dict(points (n,3) float32 sensor frame, time (n,)
+        float32, ring (n,) int32, instance (n,) int32 (-1 static), stamp)."""
+        d = self.dirs_sensor @ self.R.T  # ray directions, road frame
+        h = self.height_m
+        with np.errstate(divide="ignore", invalid="ignore"):
+            r = np.where(d[:, 2] < 0, -h / d[:, 2], np.inf)
+        inst = np.full(r.shape, -1, np.int32)
+        for w in self.walls:
+            with np.errstate(divide="ignore", invalid="ignore"):
+                tw = w.y_m / d[:, 1]
+            x, z = tw * d[:, 0], tw * d[:, 2]
+            hit = (tw > 0) & (z >= -h) & (z <= -h + w.height_m) & (x >= w.x_min_m) & (x <= w.x_max_m)
+            r = np.where(hit & (tw < r), tw, r)
+        t_abs = stamp + self.t_rel
+        t_mid = stamp + 0.5 / self.rate_hz
+        for k, v in enumerate(vehicles):
+            sel = self._columns_of(v, t_mid)
+            if sel is None:
+                continue
+            dd, tt = d[sel], t_abs[sel]
+            cx, cy = v.centre(tt)
+            lo = np.stack([cx - v.length_m / 2, cy - v.width_m / 2, np.full_like(cx, -h)], -1)
+            hi = np.stack([cx + v.length_m / 2, cy + v.width_m / 2, np.full_like(cx, -h + v.height_m)], -1)
+            with np.errstate(divide="ignore", invalid="ignore"):
+                inv = 1.0 / dd
+                t0, t1 = lo * inv, hi * inv
+            tn = np.nanmax(np.minimum(t0, t1), axis=1)
+            tf = np.nanmin(np.maximum(t0, t1), axis=1)
+            hit = (tn <= tf) & (tn > 0) & (tn < r[sel])
+            idx = sel[hit]
+            r[idx] = tn[hit]
+            inst[idx] = k
+        if self.noise:
+            r = r + self.rng.normal(0.0, self.noise, r.shape)
+        ok = np.isfinite(r) & (r < self.max_range_m) & (r > 0)
+        pts = (self.dirs_sensor[ok] * r[ok, None]).astype(np.float32)
+        return dict(points=pts, time=self.t_rel[ok].astype(np.float32), ring=self.ring[ok].astype(np.int32),
+                    instance=inst[ok], stamp=float(stamp))
+
+    def _columns_of(self, v: Vehicle, t_mid: float) -> np.ndarray | None:
+        """Ray indices whose column can see vehicle v during this revolution (its footprint ± motion)."""
+        cx, cy = v.centre(np.array([t_mid]))
+        reach = abs(v.speed_mps) / self.rate_hz + v.length_m
+        xs = cx[0] + np.array([-1, 1]) * (reach / 2 + v.length_m / 2)
+        ys = cy[0] + np.array([-1, 1]) * (v.width_m / 2 + 0.5) + np.array([-v.lane_change_dy_m, v.lane_change_dy_m]) * (v.lane_change_at_s is not None)
+        zs = np.array([-self.height_m, -self.height_m + v.height_m])
+        corners = np.stack(np.meshgrid(xs, ys, zs, indexing="ij"), -1).reshape(-1, 3)
+        if np.min(np.hypot(corners[:, 0], corners[:, 1])) > self.max_range_m:
+            return None
+        cs = corners @ self.R  # sensor frame (R^T p)
+        az = np.arctan2(cs[:, 1], cs[:, 0])
+        ref = az[0]
+        rel = (az - ref + np.pi) % (2 * np.pi) - np.pi
+        step = 2 * np.pi / self.columns
+        c0 = int(np.floor((ref + rel.min()) / step)) - 1
+        c1 = int(np.ceil((ref + rel.max()) / step)) + 1
+        cols = np.arange(c0, c1 + 1) % self.columns
+        if cols.size >= self.columns:
+            cols = np.arange(self.columns)
+        return (np.arange(self.beams)[:, None] * self.columns + cols[None, :]).reshape(-1)
+
+
+def traffic(n: int, rng: np.random.Generator, lanes_y_m=(4.0, 7.5, 11.0), speed_mps=(25.0, 30.0),
+            headway_s=1.0, view_m=80.0, two_way_lanes_y_m=()) -> tuple[list[Vehicle], float]:
+    """n vehicles entering the view (x = ∓view_m) one per headway on random lanes. Returns (vehicles,
+    the time by which all have left the view, s). Lanes in two_way_lanes_y_m drive towards -X."""
+    all_lanes = [(y, 1.0) for y in lanes_y_m] + [(y, -1.0) for y in two_way_lanes_y_m]
+    out = []
+    for i in range(n):
+        y, sign = all_lanes[int(rng.integers(len(all_lanes)))]
+        v = float(rng.uniform(*speed_mps))
+        t_in = i * headway_s + float(rng.uniform(0, 0.3 * headway_s))
+        out.append(Vehicle(x0_m=sign * (-view_m - v * t_in), y_m=y, speed_mps=sign * v,
+                           length_m=float(rng.uniform(4.0, 5.0)), width_m=float(rng.uniform(1.7, 2.0))))
+    return out, n * headway_s + 2 * view_m / speed_mps[0] + 1.0
