@@ -28,7 +28,7 @@ from sim.config import SensorConfig
 from sim.frames import R_world_vehicle
 from sim.raycast import ParallelCaster, SceneCaster, VehicleCaster
 from sim.sensors import SensorSpec, check_sensor_config
-from sim.vehicles import template_keys, vehicle_scales
+from sim.vehicles import template_keys
 from sim.world import (
     LABEL_CLUTTER,
     LABEL_NONE,
@@ -141,10 +141,24 @@ class VehicleTrack:
 
     def poses(self, times_s: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Poses at T times: centre_world (T, V, 3), heading_rad (T, V), slope_rad (T, V), float64."""
-        dt = np.asarray(times_s, dtype=np.float64)[:, None] - self._t0[None, :]  # (T, V)
-        alpha = dt * self._rate[None, :]
-        centre = self._c0[None] + alpha[..., None] * (self._c1 - self._c0)[None] + dt[..., None] * self._v[None]
-        return centre, self._h0[None] + alpha * self._dh[None], self._s0[None] + alpha * self._ds[None]
+        T, V = len(times_s), len(self)
+        c, h, s = self.poses_of(np.repeat(np.asarray(times_s, dtype=np.float64), V), np.tile(np.arange(V), T))
+        return c.reshape(T, V, 3), h.reshape(T, V), s.reshape(T, V)
+
+    def poses_of(self, times_s: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Poses of vehicles v (P,) at times_s (P,): centre_world (P, 3), heading_rad (P,), slope_rad (P,)."""
+        dt = np.asarray(times_s, dtype=np.float64) - self._t0[v]
+        alpha = dt * self._rate[v]
+        centre = self._c0[v] + alpha[:, None] * (self._c1[v] - self._c0[v]) + dt[:, None] * self._v[v]
+        return centre, self._h0[v] + alpha * self._dh[v], self._s0[v] + alpha * self._ds[v]
+
+    def max_travel_m(self, duration_s: float) -> np.ndarray:
+        """(V,) float64, how far each vehicle's centre moves in duration_s, metres."""
+        return (np.linalg.norm((self._c1 - self._c0) * self._rate[:, None] + self._v, axis=1) * duration_s)
+
+    def max_turn_rad(self, duration_s: float) -> np.ndarray:
+        """(V,) float64, how far heading and slope turn together in duration_s, radians."""
+        return (np.abs(self._dh) + np.abs(self._ds)) * self._rate * duration_s
 
     def states_at(self, t_s: float) -> VehicleStates:
         """The vehicles at one instant, as VehicleStates (truth boxes at a firing time)."""
@@ -252,46 +266,75 @@ class Lidar:
         return self._background
 
     # -- 2. vehicles ----------------------------------------------------------------------------------
-    def _candidate_rays(self, centre_s: np.ndarray, radius_m: np.ndarray
-                        ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """The rays that may hit each vehicle: those inside the cone its bounding sphere subtends from the
-        sensor, per motion slice (exact for the sphere, so conservative for the vehicle).
+    def _active_pairs(self, track: VehicleTrack, stamp_s: float, box_centre_v: np.ndarray, radius_m: np.ndarray,
+                      R_local_sensor: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The (slice, vehicle) pairs worth a closer look: slices whose columns may see the sphere that
+        bounds the vehicle over the whole revolution (its bounding sphere at mid-frame, grown by how far
+        it moves and turns). Returns s_idx, v_idx (P,) int64."""
+        C, V = self.columns, len(track)
+        period_s = 1.0 / self.cfg.rate_hz
+        centre_w, heading, slope = track.poses_of(np.full(V, stamp_s + period_s / 2), np.arange(V))
+        sphere = centre_w - self.origin_world + _rotate(heading, slope, box_centre_v)
+        grow = track.max_travel_m(period_s / 2) + np.linalg.norm(box_centre_v, axis=1) * track.max_turn_rad(period_s / 2)
+        q = sphere @ R_local_sensor  # sensor frame (row form of R_local_sensorᵀ p)
+        centre_col, half_col = self._column_window(q, radius_m + grow)
+        # columns [centre − half, centre + half] (wrapped) → the slices that hold them
+        lo = np.floor(centre_col - half_col).astype(np.int64)
+        n_cols = np.minimum(np.floor(centre_col + half_col).astype(np.int64) - lo + 1, C)
+        first_slice = self.slice_of_col[lo % C]
+        last_slice = self.slice_of_col[(lo + n_cols - 1) % C]
+        n_slices = len(self.slice_time_s)
+        count = (last_slice - first_slice) % n_slices + 1
+        count = np.where(n_cols >= C, n_slices, count)
+        first_slice = np.where(n_cols >= C, 0, first_slice)
+        v_idx = np.repeat(np.arange(V), count)
+        s_idx = (np.arange(len(v_idx)) - np.repeat(np.cumsum(count) - count, count) + first_slice[v_idx]) % n_slices
+        return s_idx, v_idx
 
-        centre_s : (S, V, 3) sphere centres in the sensor frame per slice, metres; radius_m : (V,)
-        Returns the active (slice, vehicle) pairs s_idx, v_idx (P,) and the rays ray (m,) with their pair
-        (m,) index into them, int64; rays come grouped by pair.
+    def _column_window(self, q: np.ndarray, radius_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Fractional column of the axis of the cone a sphere (centre q (P, 3), sensor frame) subtends, and a
+        conservative half-width in columns (the cone's azimuth extent asin(sin α / cos el), widened by the
+        beams' azimuth-offset spread); half-width C where the cone holds the spin axis."""
+        C = self.columns
+        dist = np.linalg.norm(q, axis=1)
+        sin_a = np.clip(radius_m / np.maximum(dist, 1e-12), 0.0, 1.0)
+        el_q = np.arcsin(np.clip(q[:, 2] / np.maximum(dist, 1e-12), -1.0, 1.0))
+        full = (sin_a >= 1.0) | (np.abs(el_q) + np.arcsin(sin_a) >= np.pi / 2 - 1e-9)
+        half_w = np.arcsin(np.clip(sin_a / np.maximum(np.cos(el_q), 1e-12), 0.0, 1.0))
+        per_rad = C / (2.0 * np.pi)
+        centre_col = (-np.arctan2(q[:, 1], q[:, 0]) + self._off_mid) * per_rad
+        return centre_col, np.where(full, float(C), (half_w + self._off_half) * per_rad + 1.0)
+
+    def _candidate_rays(self, s_idx: np.ndarray, centre_s: np.ndarray, radius_m: np.ndarray
+                        ) -> tuple[np.ndarray, np.ndarray]:
+        """The rays of slices s_idx (P,) inside the cone each pair's bounding sphere (centre centre_s (P, 3),
+        sensor frame, radius_m (P,)) subtends from the sensor: exact for the sphere, so conservative.
+
+        Returns ray (m,) int64 and pair (m,) int64, the index into s_idx of each ray; grouped by pair.
         """
         C, B = self.columns, self.beams
         per_rad = C / (2.0 * np.pi)
-        dist = np.linalg.norm(centre_s, axis=2)  # (S, V)
-        radius = radius_m[None, :] * (1.0 + 1e-6) + 1e-4  # margin over rounding
+        radius = radius_m * (1.0 + 1e-6) + 1e-4  # margin over rounding
+        dist = np.linalg.norm(centre_s, axis=1)
         inside = dist <= radius
         sin_a = np.where(inside, 1.0, radius / np.maximum(dist, 1e-12))
         alpha = np.arcsin(np.clip(sin_a, 0.0, 1.0))
-        el_q = np.arcsin(np.clip(centre_s[..., 2] / np.maximum(dist, 1e-12), -1.0, 1.0))
-        az_q = np.arctan2(centre_s[..., 1], centre_s[..., 0])
-        # 1. (slice, vehicle) pairs whose coarse window (azimuth half-width asin(sin α / cos el), widened
-        #    by the beams' offset spread) meets the slice's columns; rings within α in elevation
+        el_q = np.arcsin(np.clip(centre_s[:, 2] / np.maximum(dist, 1e-12), -1.0, 1.0))
+        az_q = np.arctan2(centre_s[:, 1], centre_s[:, 0])
         full = inside | (np.abs(el_q) + alpha >= np.pi / 2 - 1e-9)
-        half_w = np.arcsin(np.clip(sin_a / np.maximum(np.cos(el_q), 1e-12), 0.0, 1.0))
-        centre_col = (-az_q + self._off_mid) * per_rad  # fractional column of the cone's axis
-        half_col = np.where(full, C, (half_w + self._off_half) * per_rad + 1.0)
-        c0, c1 = self.slice_col_lo[:, None], self.slice_col_hi[:, None]  # (S, 1) inclusive column range
-        gap = np.abs((centre_col - (c0 + c1) / 2.0 + C / 2.0) % C - C / 2.0) - (c1 - c0) / 2.0
-        s_idx, v_idx = np.nonzero(gap <= half_col)
-        eq, a, full_p = el_q[s_idx, v_idx], alpha[s_idx, v_idx], full[s_idx, v_idx]
-        ring_lo = np.where(inside[s_idx, v_idx], 0, np.searchsorted(self._el_sorted, eq - a, side="left"))
-        ring_hi = np.where(inside[s_idx, v_idx], B - 1, np.searchsorted(self._el_sorted, eq + a, side="right") - 1)
+        # 1. rings within α in elevation (the great-circle distance is at least the elevation difference)
+        ring_lo = np.where(inside, 0, np.searchsorted(self._el_sorted, el_q - alpha, side="left"))
+        ring_hi = np.where(inside, B - 1, np.searchsorted(self._el_sorted, el_q + alpha, side="right") - 1)
         # 2. per (pair, ring): the cone's exact azimuth half-width at the ring's elevation,
         #    cos Δθ ≥ (cos α − sin el sin el_q) / (cos el cos el_q)
         n_rings = np.maximum(ring_hi - ring_lo + 1, 0)
         pr = np.repeat(np.arange(len(s_idx)), n_rings)
         ring = np.arange(len(pr)) - np.repeat(np.cumsum(n_rings) - n_rings, n_rings) + ring_lo[pr]
-        el_b, eq, a = self._el_sorted[ring], eq[pr], a[pr]
+        el_b, eq, a = self._el_sorted[ring], el_q[pr], alpha[pr]
         with np.errstate(divide="ignore", invalid="ignore"):
             cos_dt = (np.cos(a) - np.sin(el_b) * np.sin(eq)) / (np.cos(el_b) * np.cos(eq))
-        half = np.where(full_p[pr] | (cos_dt <= -1.0), C, np.arccos(np.clip(cos_dt, -1.0, 1.0)) * per_rad + 1e-3)
-        centre = (-az_q[s_idx, v_idx][pr] + self._off[ring]) * per_rad
+        half = np.where(full[pr] | (cos_dt <= -1.0), C, np.arccos(np.clip(cos_dt, -1.0, 1.0)) * per_rad + 1e-3)
+        centre = (-az_q[pr] + self._off[ring]) * per_rad
         lo_s, hi_s = self.slice_col_lo[s_idx[pr]], self.slice_col_hi[s_idx[pr]]
         centre = centre + C * np.round(((lo_s + hi_s) / 2.0 - centre) / C)  # the copy nearest the slice
         wide = half >= C / 2.0 - (hi_s - lo_s)
@@ -301,7 +344,7 @@ class Lidar:
         # 3. the rays: columns lo..hi of each (pair, ring)
         trip = np.repeat(np.arange(len(lo)), n_cols)
         col = np.arange(len(trip)) - np.repeat(np.cumsum(n_cols) - n_cols, n_cols) + lo[trip]
-        return s_idx, v_idx, col * B + ring[trip], pr[trip]
+        return col * B + ring[trip], pr[trip]
 
     def _cast_vehicles(self, track: VehicleTrack, stamp_s: float, R_local_sensor: np.ndarray,
                        bg: _Background) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -310,62 +353,61 @@ class Lidar:
         Returns ray (w,) int64, t_m (w,) float32, vehicle index (w,) int64, cos_inc (w,) float32.
         """
         empty = (np.zeros(0, np.int64), np.zeros(0, np.float32), np.zeros(0, np.int64), np.zeros(0, np.float32))
-        if len(track) == 0:
-            return empty
         V = len(track)
+        if V == 0:
+            return empty
         states_like = VehicleStates(0.0, track.ids, track.vtype, track.vclass, np.zeros((V, 3)), np.zeros(V),
                                     np.zeros(V), np.zeros(V), track.dims_m[:, 0], track.dims_m[:, 1],
                                     track.dims_m[:, 2])
         keys = template_keys(self.templates, states_like)
         key_names, key_of_v = np.unique(keys.astype(str), return_inverse=True)
-        scale = vehicle_scales(self.templates, states_like, keys)  # (V, 3) template → vehicle, per axis
-        lo = np.array([self.vehicles.box_lo[k] for k in keys]) * scale
-        hi = np.array([self.vehicles.box_hi[k] for k in keys]) * scale
+        # per-axis scale template → vehicle dimensions (as sim.vehicles.vehicle_scales, from cached bounds)
+        lo_t = np.array([self.vehicles.box_lo[k] for k in key_names])[key_of_v]
+        hi_t = np.array([self.vehicles.box_hi[k] for k in key_names])[key_of_v]
+        scale = track.dims_m / (hi_t - lo_t)
+        lo, hi = lo_t * scale, hi_t * scale
         box_centre_v, radius = (lo + hi) / 2.0, np.linalg.norm(hi - lo, axis=1) / 2.0
-        # bounding-sphere centres per slice in the local frame (float64 before any float32):
-        # centre + R_world_vehicle @ box centre, with R's columns forward, left, up written out
-        centre_w, heading, slope = track.poses(stamp_s + self.slice_time_s)  # (S, V, 3), (S, V), (S, V)
+        # (slice, vehicle) pairs that may matter, ordered by template so that each template's rays are
+        # one contiguous run; then each pair's pose at its slice's time (local frame, float64 first)
+        s_idx, v_idx = self._active_pairs(track, stamp_s, box_centre_v, radius, R_local_sensor)
+        order = np.argsort(key_of_v[v_idx], kind="stable")
+        s_idx, v_idx = s_idx[order], v_idx[order]
+        centre_w, heading, slope = track.poses_of(stamp_s + self.slice_time_s[s_idx], v_idx)
         centre_l = centre_w - self.origin_world
-        ch, sh, cs, ss = np.cos(heading), np.sin(heading), np.cos(slope), np.sin(slope)
-        bx, by, bz = box_centre_v[:, 0], box_centre_v[:, 1], box_centre_v[:, 2]
-        sphere_l = centre_l + np.stack([ch * cs * bx - sh * by - ch * ss * bz,
-                                        sh * cs * bx + ch * by - sh * ss * bz,
-                                        ss * bx + cs * bz], axis=-1)
-        s_idx, v_idx, ray, pair = self._candidate_rays(sphere_l @ R_local_sensor, radius)  # row form of Rᵀp
+        sphere_s = (centre_l + _rotate(heading, slope, box_centre_v[v_idx])) @ R_local_sensor
+        ray, pair = self._candidate_rays(s_idx, sphere_s, radius[v_idx])
         if len(ray) == 0:
             return empty
-        # rays into template frames, per active pair: o' = S⁻¹Rᵀ(0 − c), d' = S⁻¹Rᵀ R_local_sensor d_sensor
+        # rays into template frames, per pair: o' = S⁻¹Rᵀ(0 − c), d' = S⁻¹Rᵀ R_local_sensor d_sensor
         inv_s = 1.0 / scale[v_idx]  # (P, 3)
-        R_vw = np.swapaxes(R_world_vehicle(heading[s_idx, v_idx], slope[s_idx, v_idx]), 1, 2)  # (P, 3, 3)
+        R_vw = np.swapaxes(R_world_vehicle(heading, slope), 1, 2)  # (P, 3, 3) world → vehicle
         M = ((R_vw @ R_local_sensor) * inv_s[:, :, None]).astype(np.float32).reshape(-1, 9)  # sensor → tpl
-        o_p = ((R_vw @ -centre_l[s_idx, v_idx][:, :, None])[:, :, 0] * inv_s).astype(np.float32)  # (P, 3)
+        o_p = ((R_vw @ -centre_l[:, :, None])[:, :, 0] * inv_s).astype(np.float32)  # (P, 3)
         Mr, d_s = M.take(pair, axis=0), self.dirs_sensor32[ray]
         d_t = np.empty((len(ray), 3), np.float32)
         for i in range(3):
             d_t[:, i] = Mr[:, 3 * i] * d_s[:, 0] + Mr[:, 3 * i + 1] * d_s[:, 1] + Mr[:, 3 * i + 2] * d_s[:, 2]
         o_t = o_p.take(pair, axis=0)
         tfar = np.minimum(bg.t_m[ray], np.float32(self.spec.max_range_m))
-        veh = v_idx[pair]
-        t_hit = np.full(len(ray), np.inf, np.float32)
-        cos_inc = np.zeros(len(ray), np.float32)
-        key_of_ray = key_of_v[veh]
+        t_hit = np.empty(len(ray), np.float32)
+        normal = np.empty((len(ray), 3), np.float32)
+        bounds = np.searchsorted(key_of_v[v_idx[pair]], np.arange(len(key_names) + 1))  # runs per template
         for k, name in enumerate(key_names):
-            sel = np.flatnonzero(key_of_ray == k)
-            hits = self.vehicles.cast(self.caster, name, o_t[sel], d_t[sel], tfar[sel])
-            t_hit[sel] = hits.t_m
-            # incidence: n ∝ R S⁻¹ Ng and d = R S d' in the local frame → |cos| = |Ng·d'| / |S⁻¹ Ng|
-            ng = hits.normal
-            num = np.abs(np.einsum("ij,ij->i", ng, d_t[sel]))
-            den = np.linalg.norm(ng * inv_s.astype(np.float32).take(pair[sel], axis=0), axis=1)
-            cos_inc[sel] = np.where(den > 0, num / np.maximum(den, 1e-30), 0.0)
-        hit = np.isfinite(t_hit)
-        ray, t_hit, veh, cos_inc = ray[hit], t_hit[hit], veh[hit], cos_inc[hit]
+            run = slice(bounds[k], bounds[k + 1])
+            hits = self.vehicles.cast(self.caster, name, o_t[run], d_t[run], tfar[run])
+            t_hit[run], normal[run] = hits.t_m, hits.normal
+        hit = np.flatnonzero(np.isfinite(t_hit))
+        ray, t_hit, pair = ray[hit], t_hit[hit], pair[hit]
         # nearest vehicle per ray (cones of different vehicles overlap)
         order = np.lexsort((t_hit, ray))
         first = np.ones(len(order), dtype=bool)
         first[1:] = ray[order][1:] != ray[order][:-1]
         win = order[first]
-        return ray[win], t_hit[win], veh[win], cos_inc[win]
+        # incidence: n ∝ R S⁻¹ Ng and d = R S d' in the local frame → |cos| = |Ng·d'| / |S⁻¹ Ng|
+        ng, d_w = normal[hit[win]], d_t[hit[win]]
+        den = np.linalg.norm(ng * inv_s[pair[win]], axis=1)
+        cos_inc = np.where(den > 0, np.abs(np.sum(ng * d_w, axis=1)) / np.maximum(den, 1e-30), 0.0)
+        return ray[win], t_hit[win], v_idx[pair[win]], cos_inc.astype(np.float32)
 
     # -- 3. the frame ---------------------------------------------------------------------------------
     def scan(self, stamp_s: float, R_road_sensor: np.ndarray, states_t0: VehicleStates,
@@ -419,6 +461,14 @@ class Lidar:
 
     def close(self) -> None:
         self.caster.close()
+
+
+def _rotate(heading_rad: np.ndarray, slope_rad: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """R_world_vehicle(heading, slope) @ v for (P,) angles and (P, 3) vehicle-frame vectors → (P, 3)."""
+    ch, sh, cs, ss = np.cos(heading_rad), np.sin(heading_rad), np.cos(slope_rad), np.sin(slope_rad)
+    x, y, z = v[:, 0], v[:, 1], v[:, 2]
+    # R's columns: forward (ch cs, sh cs, ss), left (−sh, ch, 0), up (−ch ss, −sh ss, cs)
+    return np.stack([ch * cs * x - sh * y - ch * ss * z, sh * cs * x + ch * y - sh * ss * z, ss * x + cs * z], axis=1)
 
 
 def _cos_incidence(normal: np.ndarray, dirs: np.ndarray) -> np.ndarray:
