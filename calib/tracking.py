@@ -24,15 +24,46 @@ _BIG = 1e12
 _CROSS_SPEED_VAR = 2.0**2  # (m/s)², sideways speed prior of a new track once the road direction is known
 
 
+_I3 = np.eye(3)
+_I6 = np.eye(6)
+
+
 def cv_F(dt: float) -> np.ndarray:
     """(6, 6) constant-velocity transition for state [p (3), v (3)], dt seconds."""
-    return np.kron(np.array([[1.0, dt], [0.0, 1.0]]), np.eye(3))
+    F = _I6.copy()
+    F[0, 3] = F[1, 4] = F[2, 5] = dt
+    return F
 
 
 def cv_Q(dt: float, accel_var: float) -> np.ndarray:
     """(6, 6) process noise of continuous white acceleration (variance accel_var, (m/s²)²) over dt;
     composes exactly over split intervals, so missed frames need no special case."""
-    return accel_var * np.kron(np.array([[dt**3 / 3, dt**2 / 2], [dt**2 / 2, dt]]), np.eye(3))
+    Q = np.empty((6, 6))
+    Q[:3, :3] = (accel_var * dt**3 / 3) * _I3
+    Q[:3, 3:] = Q[3:, :3] = (accel_var * dt**2 / 2) * _I3
+    Q[3:, 3:] = (accel_var * dt) * _I3
+    return Q
+
+
+def gate_all(X: np.ndarray, P: np.ndarray, t_last: np.ndarray, Z: np.ndarray, t_det: np.ndarray,
+             accel_var: float, meas_var: float) -> np.ndarray:
+    """(T, M) squared Mahalanobis distances of every track's prediction to every detection, each
+    predicted to the detection's own time.
+
+    X : (T, 6) states, P : (T, 6, 6), t_last : (T,) s; Z : (T, M, 3) the measurement each track would use;
+    t_det : (M,) s.
+    """
+    dt = t_det[None, :] - t_last[:, None]  # (T, M)
+    pred = X[:, None, :3] + dt[..., None] * X[:, None, 3:]
+    Ppp, Ppv, Pvv = P[:, :3, :3], P[:, :3, 3:], P[:, 3:, 3:]
+    S = (
+        Ppp[:, None]
+        + dt[..., None, None] * (Ppv + Ppv.transpose(0, 2, 1))[:, None]
+        + (dt**2)[..., None, None] * Pvv[:, None]
+        + (accel_var * np.abs(dt) ** 3 / 3 + meas_var)[..., None, None] * _I3
+    )
+    innov = Z - pred
+    return np.einsum("tmi,tmi->tm", innov, np.linalg.solve(S, innov[..., None])[..., 0])
 
 
 @dataclass(frozen=True)
@@ -70,22 +101,6 @@ class Track:
         self.zs: deque = deque([np.asarray(z, float).copy()], maxlen=n)  # measurements (bounded)
         self.ts: deque = deque([t], maxlen=n)
         self.cut: deque = deque([truncated], maxlen=n)  # the field of view cut the vehicle
-
-    def gate(self, z: np.ndarray, t: np.ndarray, accel_var: float) -> np.ndarray:
-        """(m,) squared Mahalanobis distances of measurements z (m, 3) at times t (m,) to the prediction."""
-        dt = t - self.t
-        x, P = self.kf.x, self.kf.P
-        pred = x[:3] + dt[:, None] * x[3:]
-        Ppp, Ppv, Pvv = P[:3, :3], P[:3, 3:], P[3:, 3:]
-        S = (
-            Ppp
-            + dt[:, None, None] * (Ppv + Ppv.T)
-            + (dt**2)[:, None, None] * Pvv
-            + (accel_var * np.abs(dt) ** 3 / 3)[:, None, None] * np.eye(3)
-            + self.kf.R
-        )
-        innov = z - pred
-        return np.einsum("ij,ij->i", innov, np.linalg.solve(S, innov[..., None])[..., 0])
 
     def update(self, z: np.ndarray, t: float, accel_var: float, truncated: bool = False) -> None:
         dt = max(t - self.t, 0.0)
@@ -178,11 +193,15 @@ class Tracker:
         feats = {"nearest": dets.nearest, "near_side": dets.near_side}
         # cost: squared Mahalanobis distance of each track's own tracked point to each detection
         cost = np.full((len(self.tracks), m), _BIG)
-        for i, trk in enumerate(self.tracks):
-            z = feats[trk.mode] if feats[trk.mode] is not None else dets.nearest
-            if m:
-                d2 = trk.gate(z, t_det, self.accel_var)
-                cost[i] = np.where(d2 <= self.p.gate_chi2, d2, _BIG)
+        if m and self.tracks:
+            X = np.array([trk.kf.x for trk in self.tracks])
+            P = np.array([trk.kf.P for trk in self.tracks])
+            t_last = np.array([trk.t for trk in self.tracks])
+            side = np.array([trk.mode == "near_side" and dets.near_side is not None for trk in self.tracks])
+            Z = np.where(side[:, None, None], (dets.near_side if dets.near_side is not None
+                                               else dets.nearest)[None], dets.nearest[None])
+            d2 = gate_all(X, P, t_last, Z, t_det, self.accel_var, self.p.meas_sigma_m**2)
+            cost = np.where(d2 <= self.p.gate_chi2, d2, _BIG)
         matched_trk, matched_det = set(), set()
         if cost.size:
             rows, cols = linear_sum_assignment(cost)

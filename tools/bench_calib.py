@@ -11,8 +11,11 @@ ray caster replaces it; the calibrator's tests build their scans with it too.
 
 from __future__ import annotations
 
+import argparse
+import json
 import os
 import sys
+import time
 from dataclasses import dataclass
 
 if "numpy" not in sys.modules:  # one core: BLAS threads must be fixed before numpy loads
@@ -21,6 +24,8 @@ if "numpy" not in sys.modules:  # one core: BLAS threads must be fixed before nu
 
 import numpy as np
 from scipy.spatial.transform import Rotation
+
+from calib.api import Scan
 
 
 # -- synthetic scans -------------------------------------------------------------------------------------
@@ -67,10 +72,11 @@ class SyntheticRoad:
 
     def __init__(self, rpy_deg=(0.0, 0.0, 0.0), height_m=6.0, beams=32, columns=512, fov_deg=(-22.5, 22.5),
                  rate_hz=10.0, range_noise_m=0.0, max_range_m=120.0, walls: tuple[Wall, ...] = (),
-                 rng: np.random.Generator | None = None):
+                 rng: np.random.Generator | None = None, keep_misses: bool = False):
         self.set_mount(rpy_deg)
         self.height_m, self.rate_hz, self.noise = height_m, rate_hz, range_noise_m
         self.max_range_m, self.walls = max_range_m, walls
+        self.keep_misses = keep_misses  # emit every ray, no-returns as (0, 0, 0) like a real sensor
         self.beams, self.columns = beams, columns
         self.rng = rng if rng is not None else np.random.default_rng(0)
         el = np.radians(np.linspace(fov_deg[0], fov_deg[1], beams))
@@ -86,8 +92,8 @@ class SyntheticRoad:
         self.R = Rotation.from_euler("ZYX", [yaw, pitch, roll], degrees=True).as_matrix()
 
     def frame(self, stamp: float, vehicles: list[Vehicle]) -> dict:
-        """One revolution starting at `stamp`. Returns dict(points (n,3) float32 sensor frame, time (n,)
-        float32, ring (n,) int32, instance (n,) int32 (-1 static), stamp)."""
+        """One revolution starting at `stamp`: a Scan with points (n, 3) float32 sensor frame, time (n,)
+        float32, ring (n,) int32 and the true instance (n,) int32 (-1 static; read only by the oracle)."""
         d = self.dirs_sensor @ self.R.T  # ray directions, road frame
         h = self.height_m
         with np.errstate(divide="ignore", invalid="ignore"):
@@ -121,9 +127,12 @@ class SyntheticRoad:
         if self.noise:
             r = r + self.rng.normal(0.0, self.noise, r.shape)
         ok = np.isfinite(r) & (r < self.max_range_m) & (r > 0)
+        if self.keep_misses:
+            r = np.where(ok, r, 0.0)
+            ok = np.ones(r.shape, bool)
         pts = (self.dirs_sensor[ok] * r[ok, None]).astype(np.float32)
-        return dict(points=pts, time=self.t_rel[ok].astype(np.float32), ring=self.ring[ok].astype(np.int32),
-                    instance=inst[ok], stamp=float(stamp))
+        return Scan(points=pts, time=self.t_rel[ok].astype(np.float32), stamp=float(stamp),
+                    ring=self.ring[ok].astype(np.int32), instance=inst[ok])
 
     def _columns_of(self, v: Vehicle, t_mid: float) -> np.ndarray | None:
         """Ray indices whose column can see vehicle v during this revolution (its footprint ± motion)."""
@@ -149,15 +158,125 @@ class SyntheticRoad:
 
 
 def traffic(n: int, rng: np.random.Generator, lanes_y_m=(4.0, 7.5, 11.0), speed_mps=(25.0, 30.0),
-            headway_s=1.0, view_m=80.0, two_way_lanes_y_m=()) -> tuple[list[Vehicle], float]:
-    """n vehicles entering the view (x = ∓view_m) one per headway on random lanes. Returns (vehicles,
-    the time by which all have left the view, s). Lanes in two_way_lanes_y_m drive towards -X."""
+            headway_s=1.0, view_m=80.0, two_way_lanes_y_m=(), t0_s=0.0) -> tuple[list[Vehicle], float]:
+    """n vehicles entering the view (x = ∓view_m) one per headway on random lanes, the first at t0_s
+    (negative: the road is already busy at t = 0). Returns (vehicles, the time by which all have left
+    the view, s). Lanes in two_way_lanes_y_m drive towards -X."""
     all_lanes = [(y, 1.0) for y in lanes_y_m] + [(y, -1.0) for y in two_way_lanes_y_m]
     out = []
     for i in range(n):
         y, sign = all_lanes[int(rng.integers(len(all_lanes)))]
         v = float(rng.uniform(*speed_mps))
-        t_in = i * headway_s + float(rng.uniform(0, 0.3 * headway_s))
+        t_in = t0_s + i * headway_s + float(rng.uniform(0, 0.3 * headway_s))
         out.append(Vehicle(x0_m=sign * (-view_m - v * t_in), y_m=y, speed_mps=sign * v,
                            length_m=float(rng.uniform(4.0, 5.0)), width_m=float(rng.uniform(1.7, 2.0))))
-    return out, n * headway_s + 2 * view_m / speed_mps[0] + 1.0
+    return out, t0_s + n * headway_s + 2 * view_m / speed_mps[0] + 1.0
+
+
+# -- the benchmark ---------------------------------------------------------------------------------------
+CASES = {
+    # name: (beams, columns, vehicles in the stream, headway s)
+    "os1-128-2048x10-40veh": (128, 2048, 300, 0.2),
+    "os1-64-1024x10-20veh": (64, 1024, 150, 0.4),
+}
+HEADLINE = "os1-128-2048x10-40veh"
+_MARGIN_M = 0.3
+
+
+def baseline_pass(points: np.ndarray, ring: np.ndarray, background: np.ndarray) -> np.ndarray:
+    """The plain numpy floor: one range-image comparison of every point against a background image.
+    points (n, 3) float32, ring (n,) int, background (beams, columns) float32 → foreground (n,) bool."""
+    r = np.sqrt(np.einsum("ij,ij->i", points, points))
+    az = np.arctan2(points[:, 1], points[:, 0])
+    columns = background.shape[1]
+    col = np.rint(az * (columns / (2 * np.pi))).astype(np.int64) % columns
+    return r < background[ring, col] - _MARGIN_M
+
+
+def run_case(name: str, frames: int, seed: int = 7) -> dict:
+    from calib import make_calibrator
+
+    beams, columns, n_veh, headway = CASES[name]
+    rng = np.random.default_rng(seed)
+    road = SyntheticRoad((1.5, 4.0, 8.0), beams=beams, columns=columns, range_noise_m=0.03,
+                         walls=(Wall(-4.0, 2.0),), rng=rng, keep_misses=True)
+    vehicles, _ = traffic(n_veh, rng, two_way_lanes_y_m=(16.0, 19.5), headway_s=headway, t0_s=-8.0)
+    cal = make_calibrator("wen2023")
+    warm = cal.params.background_frames + 2
+    scans = [road.frame(0.1 * k, vehicles) for k in range(warm + frames)]
+    for scan in scans[:warm]:  # learning the background is not the steady state
+        cal.update(scan)
+    t0 = time.perf_counter()
+    for scan in scans[warm:]:
+        est = cal.update(scan)
+    t_cal = (time.perf_counter() - t0) / frames
+    bg = np.full((beams, columns), np.inf, np.float32)
+    t0 = time.perf_counter()
+    for scan in scans[warm:]:
+        baseline_pass(scan.points, scan.ring, bg)
+    t_base = (time.perf_counter() - t0) / frames
+    in_view = [int(np.unique(s.instance[s.instance >= 0]).size) for s in scans[warm:]]
+    if os.environ.get("ROADCAL_PROFILE"):
+        import cProfile
+        import pstats
+
+        cal.reset()
+        for scan in scans[:warm]:
+            cal.update(scan)
+        prof = cProfile.Profile()
+        prof.enable()
+        for scan in scans[warm:]:
+            cal.update(scan)
+        prof.disable()
+        pstats.Stats(prof).sort_stats("tottime").print_stats(18)
+    return {
+        "case": name,
+        "points_per_frame": int(np.mean([s.points.shape[0] for s in scans[warm:]])),
+        "rays_per_frame": beams * columns,
+        "vehicles_in_view": float(np.mean(in_view)),
+        "frames": frames,
+        "fps": 1.0 / t_cal,
+        "baseline_fps": 1.0 / t_base,
+        "ratio": t_cal / t_base,
+        "ms_per_frame": 1e3 * t_cal,
+        "clusters_last_frame": est.diagnostics.n_clusters,
+    }
+
+
+def get_options(argv: list[str] | None) -> argparse.Namespace:
+    ap = argparse.ArgumentParser(prog="roadcal bench calib", description=__doc__.split("\n\n")[0])
+    ap.add_argument("--frames", type=int, default=30, help="timed frames per case (default 30)")
+    ap.add_argument("--json", action="store_true", help="print one JSON object")
+    ap.add_argument("--case", choices=sorted(CASES), action="append", help="only these cases")
+    args = ap.parse_args(argv)
+    if args.frames < 1:
+        ap.error(f"--frames {args.frames}: must be >= 1")
+    return args
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = get_options(argv)
+    pinned = hasattr(os, "sched_setaffinity")
+    if pinned:  # one core, as the headline case says (restored afterwards)
+        cpus = os.sched_getaffinity(0)
+        os.sched_setaffinity(0, {min(cpus)})
+    try:
+        names = args.case or [HEADLINE, *[c for c in CASES if c != HEADLINE]]
+        cases = [run_case(n, args.frames) for n in names]
+    finally:
+        if pinned:
+            os.sched_setaffinity(0, cpus)
+    head = next((c for c in cases if c["case"] == HEADLINE), cases[0])
+    if args.json:
+        print(json.dumps({"bench": "calib", "case": head["case"], "ratio": head["ratio"], "fps": head["fps"],
+                          "baseline_fps": head["baseline_fps"], "cases": cases}))
+    else:
+        for c in cases:
+            print(f"{c['case']}: {c['points_per_frame']} points, {c['vehicles_in_view']:.0f} vehicles in view; "
+                  f"update {c['fps']:.1f} frames/s ({c['ms_per_frame']:.1f} ms), baseline "
+                  f"{c['baseline_fps']:.1f} frames/s, ratio {c['ratio']:.2f} (one core)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
