@@ -389,17 +389,16 @@ class Lidar:
             d_t[:, i] = Mr[:, 3 * i] * d_s[:, 0] + Mr[:, 3 * i + 1] * d_s[:, 1] + Mr[:, 3 * i + 2] * d_s[:, 2]
         o_t = o_p.take(pair, axis=0)
         tfar = np.minimum(bg.t_m[ray], np.float32(self.spec.max_range_m))
-        t_hit = np.empty(len(ray), np.float32)
-        normal = np.empty((len(ray), 3), np.float32)
         bounds = np.searchsorted(key_of_v[v_idx[pair]], np.arange(len(key_names) + 1))  # runs per template
-        for k, name in enumerate(key_names):
-            run = slice(bounds[k], bounds[k + 1])
-            hits = self.vehicles.cast(self.caster, name, o_t[run], d_t[run], tfar[run])
-            t_hit[run], normal[run] = hits.t_m, hits.normal
+        runs = [slice(bounds[k], bounds[k + 1]) for k in range(len(key_names))]
+        hits = self.vehicles.cast_many(self.caster, [(name, o_t[r], d_t[r], tfar[r])
+                                                     for name, r in zip(key_names, runs, strict=True)])
+        t_hit = np.concatenate([h.t_m for h in hits])
+        normal = np.concatenate([h.normal for h in hits])
         hit = np.flatnonzero(np.isfinite(t_hit))
         ray, t_hit, pair = ray[hit], t_hit[hit], pair[hit]
         # nearest vehicle per ray (cones of different vehicles overlap)
-        order = np.lexsort((t_hit, ray))
+        order = np.argsort((ray << 32) | t_hit.view(np.uint32).astype(np.int64))  # by ray, then t (t ≥ 0)
         first = np.ones(len(order), dtype=bool)
         first[1:] = ray[order][1:] != ray[order][:-1]
         win = order[first]

@@ -14,7 +14,6 @@ from __future__ import annotations
 
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
-from itertools import pairwise
 
 import numpy as np
 import trimesh
@@ -62,27 +61,48 @@ class ParallelCaster:
     def run(self, scene: rtcs.EmbreeScene | None, origins: np.ndarray, dirs: np.ndarray,
             tfar_m: np.ndarray | float) -> Hits:
         """Cast n rays; origins, dirs : (n, 3) float32 (dirs unit length); tfar_m : (n,) or scalar, metres."""
-        n = len(origins)
-        tfar = np.empty(n, np.float32)
-        tfar[:] = tfar_m  # our own copy: Embree writes into it
-        if scene is None or n == 0:
-            return Hits(np.full(n, np.inf, np.float32), np.full(n, -1, np.int32), np.zeros((n, 3), np.float32))
-        origins = np.ascontiguousarray(origins, dtype=np.float32)
-        dirs = np.ascontiguousarray(dirs, dtype=np.float32)
-        if self._pool is None or n < _MIN_CHUNK_RAYS:
-            parts = [scene.run(origins, dirs, dists=tfar, output=1)]
-        else:
-            edges = np.linspace(0, n, max(8, 4 * self.threads) + 1).astype(int)
-            parts = list(self._pool.map(
-                lambda ab: scene.run(origins[ab[0]:ab[1]], dirs[ab[0]:ab[1]], dists=tfar[ab[0]:ab[1]],
-                                     output=1),
-                pairwise(edges)))
-        geom = np.concatenate([p["geomID"] for p in parts])
-        hit = geom >= 0
-        t = np.where(hit, np.concatenate([p["tfar"] for p in parts]), np.float32(np.inf)).astype(np.float32)
-        prim = np.where(hit, np.concatenate([p["primID"] for p in parts]), -1).astype(np.int32)
-        normal = np.concatenate([p["Ng"] for p in parts])
-        return Hits(t, prim, normal)
+        return self.run_many([(scene, origins, dirs, tfar_m)])[0]
+
+    def run_many(self, batches: list[tuple[rtcs.EmbreeScene | None, np.ndarray, np.ndarray, np.ndarray | float]]
+                 ) -> list[Hits]:
+        """Cast several batches (scene, origins, dirs, tfar_m) together: the work is cut into chunks of
+        similar size over all batches (≥ 8 for a full frame on 2 threads), so small batches share threads."""
+        prepared = []
+        for scene, origins, dirs, tfar_m in batches:
+            n = len(origins)
+            tfar = np.empty(n, np.float32)
+            tfar[:] = tfar_m  # our own copy: Embree writes into it
+            prepared.append((scene, np.ascontiguousarray(origins, dtype=np.float32),
+                             np.ascontiguousarray(dirs, dtype=np.float32), tfar))
+        total = sum(len(p[1]) for p in prepared if p[0] is not None)
+        n_chunks = 1 if self._pool is None else int(np.clip(total // _MIN_CHUNK_RAYS, 1, max(8, 4 * self.threads)))
+        step = max(-(-total // n_chunks), 1)
+        tasks = []  # (batch, start, stop)
+        for b, (scene, origins, _, _) in enumerate(prepared):
+            if scene is not None:
+                tasks += [(b, a, min(a + step, len(origins))) for a in range(0, len(origins), step)]
+
+        def cast(task: tuple[int, int, int]) -> dict:
+            b, a, z = task
+            scene, origins, dirs, tfar = prepared[b]
+            return scene.run(origins[a:z], dirs[a:z], dists=tfar[a:z], output=1)
+
+        results = list(self._pool.map(cast, tasks)) if self._pool is not None and len(tasks) > 1 else \
+            [cast(t) for t in tasks]
+        out = []
+        for b, (scene, origins, _, _) in enumerate(prepared):
+            parts = [r for t, r in zip(tasks, results, strict=True) if t[0] == b]
+            n = len(origins)
+            if not parts:
+                out.append(Hits(np.full(n, np.inf, np.float32), np.full(n, -1, np.int32),
+                                np.zeros((n, 3), np.float32)))
+                continue
+            geom = np.concatenate([p["geomID"] for p in parts])
+            hit = geom >= 0
+            t = np.where(hit, np.concatenate([p["tfar"] for p in parts]), np.float32(np.inf)).astype(np.float32)
+            prim = np.where(hit, np.concatenate([p["primID"] for p in parts]), -1).astype(np.int32)
+            out.append(Hits(t, prim, np.concatenate([p["Ng"] for p in parts])))
+        return out
 
     def close(self) -> None:
         if self._pool is not None:
@@ -126,6 +146,11 @@ class VehicleCaster:
              tfar_m: np.ndarray | float) -> Hits:
         """Rays in template `key`'s frame (dirs need not be unit: t is the caller's ray parameter)."""
         return caster.run(self._scenes[key], origins_tpl, dirs_tpl, tfar_m)
+
+    def cast_many(self, caster: ParallelCaster, batches: list[tuple[str, np.ndarray, np.ndarray, np.ndarray]]
+                  ) -> list[Hits]:
+        """Several (key, origins_tpl, dirs_tpl, tfar_m) batches, cast together on the caster's threads."""
+        return caster.run_many([(self._scenes[k], o, d, t) for k, o, d, t in batches])
 
 
 def reference_cast(triangles: np.ndarray, origins: np.ndarray, dirs: np.ndarray,

@@ -6,7 +6,8 @@ In one process, on the same scene and the same rays:
   (b) project: `Lidar.scan` with moving vehicles (poses per firing slice), range noise and intensity,
       the static background cached per sensor pose as in a run.
 Scene: the default straight road (400 m, 3 lanes, terrain, clutter 0.5) from sim.network/sim.scene and the
-vehicle meshes of sim.vehicles; 40 vehicles over ±120 m of the site at 25–33 m/s.
+vehicle meshes of sim.vehicles; 40 vehicles over ±120 m of the site at 25–33 m/s; the sensor mis-mounted by
+(roll, pitch, yaw) = (0.8, -1.2, 2.5) deg as in scenarios/straight.toml. Times are medians of --frames runs.
 
     python -m tools.bench_raycast [--frames N] [--json]
 """
@@ -78,10 +79,9 @@ def bench_case(name: str, model: str, columns: int, threads: int, world, states,
     from sim.sensors import get_sensor
     from sim.vehicles import place_vehicles, vehicle_templates
 
-    scenario, site, scene = world
+    _, site, scene = world
     s0, s1 = states
-    m = scenario.mount
-    R_road_sensor = R_from_rpy_deg(m.roll_deg, m.pitch_deg, m.yaw_deg)
+    R_road_sensor = R_from_rpy_deg(*MIS_MOUNT_RPY_DEG)
     cfg = SensorConfig(model=model, columns=columns, rate_hz=10.0, range_noise_m=0.03, threads=threads)
     templates = vehicle_templates()
     lidar = Lidar(get_sensor(model), cfg, scene, templates, site.sensor_origin_world, site.R_world_road,
@@ -107,6 +107,7 @@ def bench_case(name: str, model: str, columns: int, threads: int, world, states,
             "ratio": round(t_project / t_raw, 3)}
 
 
+MIS_MOUNT_RPY_DEG = (0.8, -1.2, 2.5)  # scenarios/straight.toml's mis-mount
 HEADLINE = "os1-128 2048x10, 40 vehicles, 2 threads"
 
 
