@@ -7,7 +7,8 @@ In one process, on the same scene and the same rays:
       the static background cached per sensor pose as in a run.
 Scene: the default straight road (400 m, 3 lanes, terrain, clutter 0.5) from sim.network/sim.scene and the
 vehicle meshes of sim.vehicles; 40 vehicles over ±120 m of the site at 25–33 m/s; the sensor mis-mounted by
-(roll, pitch, yaw) = (0.8, -1.2, 2.5) deg as in scenarios/straight.toml. Times are medians of --frames runs.
+(roll, pitch, yaw) = (0.8, -1.2, 2.5) deg as in scenarios/straight.toml. Times are medians of --frames runs,
+raw and project alternating so that both see the same machine load.
 
     python -m tools.bench_raycast [--frames N] [--json]
 """
@@ -60,13 +61,15 @@ def _traffic(site, n: int, seed: int, dt_s: float = 0.1):
     return at(0.0), at(dt_s)
 
 
-def _median_s(fn, reps: int) -> float:
-    times = []
+def _interleaved_median_s(fn_a, fn_b, reps: int) -> tuple[float, float]:
+    """Median times of two functions run alternately (so both see the same machine load), seconds."""
+    times_a, times_b = [], []
     for _ in range(reps):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return float(np.median(times))
+        for fn, times in ((fn_a, times_a), (fn_b, times_b)):
+            t0 = time.perf_counter()
+            fn()
+            times.append(time.perf_counter() - t0)
+    return float(np.median(times_a)), float(np.median(times_b))
 
 
 def bench_case(name: str, model: str, columns: int, threads: int, world, states, reps: int) -> dict:
@@ -87,7 +90,6 @@ def bench_case(name: str, model: str, columns: int, threads: int, world, states,
     lidar = Lidar(get_sensor(model), cfg, scene, templates, site.sensor_origin_world, site.R_world_road,
                   np.random.default_rng(1))
     frame = lidar.scan(0.0, R_road_sensor, s0, s1)  # warm-up: casts and caches the static background
-    t_project = _median_s(lambda: lidar.scan(0.0, R_road_sensor, s0, s1), reps)
     # (a) the same rays on one committed scene: static + every vehicle at its pose (sensor-local frame)
     cars = place_vehicles(templates, s0)
     verts = np.vstack([scene.vertices_world, cars.vertices]) - site.sensor_origin_world
@@ -97,7 +99,8 @@ def bench_case(name: str, model: str, columns: int, threads: int, world, states,
     dirs = lidar._background.dirs_local
     origins = np.zeros_like(dirs)
     raw.run(origins[:1], dirs[:1], output=1)  # commit (BVH build) outside the timing
-    t_raw = _median_s(lambda: raw.run(origins, dirs, output=1), reps)
+    t_raw, t_project = _interleaved_median_s(lambda: raw.run(origins, dirs, output=1),
+                                             lambda: lidar.scan(0.0, R_road_sensor, s0, s1), reps)
     lidar.close()
     rays = len(dirs)
     return {"case": name, "rays": rays, "threads": threads, "points": len(frame),
@@ -113,7 +116,7 @@ HEADLINE = "os1-128 2048x10, 40 vehicles, 2 threads"
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="roadcal bench raycast", description=__doc__.split("\n")[0])
-    parser.add_argument("--frames", type=int, default=15, help="timed repetitions per case (median)")
+    parser.add_argument("--frames", type=int, default=21, help="timed repetitions per case (median)")
     parser.add_argument("--json", action="store_true", help="print one JSON object of the figures")
     args = parser.parse_args(argv)
 
