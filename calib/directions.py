@@ -148,6 +148,14 @@ class DirectionStats:
         mag = angle_deg(x, d)
         return mag if np.cross(x, d) @ normal >= 0 else -mag
 
+    def gate(self) -> float:
+        """Outlier gate, degrees: 4 robust sigmas of the recent accepted residuals, within
+        [gate_deg / 20, gate_deg] (clean data gets a tight gate, noisy data a wide one)."""
+        res = np.array([abs(e[2]) for e in self.recent if e[4] and e[2] is not None])
+        if res.size < 5:
+            return self.gate_deg
+        return float(np.clip(4.0 * 1.4826 * np.median(res), self.gate_deg / 20.0, self.gate_deg))
+
     def _put(self, d: np.ndarray, w: float, gen: int) -> None:
         self._sum[gen] += w * d
         self._w[gen] += w
@@ -161,7 +169,7 @@ class DirectionStats:
         ref = np.array([1.0, 0.0, 0.0]) if ref is None else ref
         d = vd.direction if vd.direction @ ref >= 0 else -vd.direction
         res = self.residual_deg(d, normal)
-        accepted = res is None or self.count < self.min_vehicles or abs(res) <= self.gate_deg
+        accepted = res is None or self.count < self.min_vehicles or abs(res) <= self.gate()
         w = vd.span_m**2
         if accepted:
             self._put(d, w, gen)
