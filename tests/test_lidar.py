@@ -158,6 +158,8 @@ MOVING = [  # id, vtype, centre at t = 0, heading deg, speed m/s
     ("b2", "bus", (-30.0, -14.0, 0.0), 20.0, 15.0),
     ("m3", "motorcycle", (8.0, -7.0, 0.0), -60.0, 30.0),
     ("p4", "passenger", (14.0, 2.0, 0.0), 135.0, 20.0),
+    ("w5", "passenger", (17.7, -3.1, 0.0), 90.0, 10.0),  # across azimuth 0 of a sensor yawed by -10 deg
+    ("b6", "bus", (-3.0, 5.5, 0.0), 0.0, 15.0),  # so near that the sensor is inside its bounding sphere
 ]
 
 
@@ -225,7 +227,7 @@ def test_instance_points_lie_in_their_truth_boxes():
     lidar = make_lidar(road_scene(), model="ouster-os1-64", columns=1024, templates=templates, origin=origin,
                        motion_slice_s=0.0)
     frame = lidar.scan(0.0, R_road_sensor, s0, s1)
-    assert list(frame.vehicle_ids[:4]) == list(s0.ids) and frame.vehicle_ids[4] == "late"
+    assert list(frame.vehicle_ids[:-1]) == list(s0.ids) and frame.vehicle_ids[-1] == "late"
     track = VehicleTrack.between(s0, s1)
     p_world = frame.points_sensor.astype(np.float64) @ R_road_sensor.T + origin
     seen = set()
@@ -242,7 +244,7 @@ def test_instance_points_lie_in_their_truth_boxes():
         tol = 1e-3
         assert np.all(np.abs(p_veh[:, 0]) <= L / 2 + tol) and np.all(np.abs(p_veh[:, 1]) <= W / 2 + tol)
         assert np.all(p_veh[:, 2] >= -tol) and np.all(p_veh[:, 2] <= H + tol)
-    assert {"t1", "b2", "m3", "p4", "late"} <= seen
+    assert {"t1", "b2", "m3", "p4", "w5", "b6", "late"} <= seen
 
 
 def test_large_world_offset_scan_equals_the_zero_offset_scan():
