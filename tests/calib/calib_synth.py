@@ -49,7 +49,7 @@ def run_stream(rpy_deg=(4.0, 10.0, 6.0), n_vehicles=8, noise_m=0.0, seed=1, head
     cal = make_calibrator(calibrator, **{"background_frames": 5, **params})
     ests, truth, stamps = [], [], []
     bumped = False
-    for k in range(int(round(t_end * 10))):
+    for k in range(round(t_end * 10)):
         stamp = 0.1 * k
         if bump_at_s is not None and not bumped and stamp >= bump_at_s:
             road.set_mount(bump_rpy_deg)

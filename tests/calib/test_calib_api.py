@@ -1,0 +1,91 @@
+"""The registry, parameter validation and the public types."""
+
+from __future__ import annotations
+
+import sys
+
+import numpy as np
+import pytest
+
+from calib import CalibConfigError, Calibrator, Estimate, Scan, available_calibrators, make_calibrator
+
+
+def test_builtins_are_registered_and_satisfy_the_protocol():
+    names = available_calibrators()
+    assert names[:2] == ["wen2023", "wen2023-oracle"]
+    cal = make_calibrator("wen2023")
+    assert isinstance(cal, Calibrator) and cal.name == "wen2023"
+    assert make_calibrator("wen2023-oracle").name == "wen2023-oracle"
+    assert make_calibrator("wen2023", oracle=True).params.oracle
+
+
+def test_unknown_name_lists_the_known_ones():
+    with pytest.raises(CalibConfigError) as exc:
+        make_calibrator("foo")
+    msg = str(exc.value)
+    assert msg.startswith("calibrator 'foo' is not registered; known: wen2023, wen2023-oracle")
+    assert "\n" not in msg and isinstance(exc.value, ValueError)
+
+
+def test_unknown_parameter_names_the_key_and_the_allowed_keys():
+    with pytest.raises(CalibConfigError, match=r"calibrator\.ransac_iters: unknown parameter; allowed: .*"
+                                               r"ransac_iterations"):
+        make_calibrator("wen2023", ransac_iters=10)
+
+
+@pytest.mark.parametrize(
+    "key, value, allowed",
+    [
+        ("ransac_iterations", 0, r"an integer in \[1, 100000\]"),
+        ("ransac_iterations", 2.5, "an integer"),
+        ("ransac_threshold_m", -1.0, r"a number in \[0.001, 10.0\]"),
+        ("ransac_threshold_m", float("nan"), "a number"),
+        ("max_tilt_deg", 90.0, r"a number in \[0.0, 89.0\]"),
+        ("oracle", 1, "true or false"),
+        ("min_vehicles", True, "an integer"),
+    ],
+)
+def test_bad_values_name_key_value_and_range(key, value, allowed):
+    with pytest.raises(CalibConfigError, match=rf"calibrator\.{key} = .* is not allowed; expected {allowed}"):
+        make_calibrator("wen2023", **{key: value})
+
+
+def test_overrides_apply_and_ints_pass_as_floats():
+    cal = make_calibrator("wen2023", ransac_threshold_m=1, min_vehicles=5)
+    assert cal.params.ransac_threshold_m == 1.0 and isinstance(cal.params.ransac_threshold_m, float)
+    assert cal.params.min_vehicles == 5
+
+
+def test_entry_point_group_registers_a_third_party_calibrator(tmp_path, monkeypatch):
+    # a real installed-distribution layout on sys.path: METADATA + entry_points.txt + the module
+    dist = tmp_path / "thirdcal-0.1.dist-info"
+    dist.mkdir()
+    (dist / "METADATA").write_text("Metadata-Version: 2.1\nName: thirdcal\nVersion: 0.1\n")
+    (dist / "entry_points.txt").write_text("[roadcal.calibrators]\nthird = thirdcal_mod:Third\n")
+    (tmp_path / "thirdcal_mod.py").write_text(
+        "import numpy as np\n"
+        "from calib import Estimate, Diagnostics\n"
+        "class Third:\n"
+        "    name = 'third'\n"
+        "    def __init__(self, **params):\n"
+        "        self.params = params\n"
+        "    def reset(self):\n"
+        "        pass\n"
+        "    def update(self, scan):\n"
+        "        return Estimate(False, np.eye(3), 0.0, 0.0, 0.0, 0, 180.0, Diagnostics(), name='third')\n"
+    )
+    monkeypatch.syspath_prepend(str(tmp_path))
+    assert "third" in available_calibrators()
+    cal = make_calibrator("third", k=1)
+    assert cal.params == {"k": 1} and isinstance(cal, Calibrator)
+    e = cal.update(Scan(points=np.zeros((0, 3), np.float32), time=np.zeros(0, np.float32), stamp=0.0))
+    assert isinstance(e, Estimate)
+    sys.modules.pop("thirdcal_mod", None)
+
+
+def test_calib_never_imports_the_simulator():
+    import subprocess
+
+    code = "import sys, calib; calib.make_calibrator('wen2023'); print(any(m == 'sim' or m.startswith('sim.') for m in sys.modules))"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "False"
