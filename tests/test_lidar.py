@@ -326,3 +326,16 @@ def test_bad_sensor_values_are_one_line_errors():
         Lidar(spec, SensorConfig(columns=1000), scene, box_templates(), np.zeros(3), np.eye(3), rng)
     with pytest.raises(ScenarioError, match=r"^sensor.rate_hz = 5.0 is outside the range of ouster-os1-64"):
         Lidar(spec, SensorConfig(rate_hz=5.0), scene, box_templates(), np.zeros(3), np.eye(3), rng)
+
+
+def test_vehicle_track_interpolates_on_the_circle_and_extrapolates_singletons():
+    a = states(0.0, [("x", "passenger", (0.0, 0.0, 0.0), 179.0, 10.0), ("gone", "truck", (5.0, 5.0, 0.0), 90.0, 20.0)])
+    b = states(0.1, [("x", "passenger", (0.0, 0.0, 0.0), -179.0, 10.0), ("new", "bus", (9.0, 0.0, 0.0), 0.0, 12.0)])
+    track = VehicleTrack.between(a, b)
+    assert list(track.ids) == ["x", "gone", "new"]
+    c, h, _ = track.poses(np.array([0.05]))
+    assert abs(abs(np.degrees(h[0, 0])) - 180.0) < 1e-9  # through 180, not through 0
+    np.testing.assert_allclose(c[0, 0], (a.centre_world[0] + b.centre_world[0]) / 2, atol=1e-12)
+    np.testing.assert_allclose(c[0, 1], a.centre_world[1] + [0.0, 20.0 * 0.05, 0.0], atol=1e-12)  # along heading
+    np.testing.assert_allclose(c[0, 2], b.centre_world[1] + [12.0 * -0.05, 0.0, 0.0], atol=1e-12)
+    np.testing.assert_allclose(track.dims_m[2], [12.0, 2.5, 3.4])
