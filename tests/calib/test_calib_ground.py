@@ -1,0 +1,65 @@
+"""RANSAC road plane: vectorised == plain-loop reference, walls never win, accumulation and jumps."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from calib.ground import GroundModel, ransac_plane, ransac_plane_reference
+
+R_TILT = Rotation.from_euler("ZYX", [6.0, 10.0, 4.0], degrees=True).as_matrix()  # R_road_sensor
+
+
+def _scene(rng, n_ground=1500, n_wall=3000, noise=0.03, R=R_TILT):
+    """Road z = -6 and a wall y = -3 (road frame), returned in the sensor frame (p_s = Rᵀ p_r)."""
+    g = np.column_stack([rng.uniform(-40, 40, n_ground), rng.uniform(-20, 20, n_ground), np.full(n_ground, -6.0)])
+    w = np.column_stack([rng.uniform(-40, 40, n_wall), np.full(n_wall, -3.0), rng.uniform(-6, 6, n_wall)])
+    pts = np.vstack([g, w])
+    pts += rng.normal(0, noise, pts.shape)
+    return pts @ R, R[2]
+
+
+def test_vectorised_agrees_with_plain_loop_reference():
+    rng = np.random.default_rng(0)
+    pts, _ = _scene(rng, 400, 600)
+    a = ransac_plane(pts, 60, 0.1, 45.0, np.random.default_rng(42))
+    b = ransac_plane_reference(pts, 60, 0.1, 45.0, np.random.default_rng(42))
+    assert a is not None and b is not None
+    np.testing.assert_allclose(a.normal, b.normal, atol=1e-12)
+    assert a.d == pytest.approx(b.d, abs=1e-9)
+    assert np.array_equal(a.inliers, b.inliers)
+
+
+def test_dominant_wall_is_never_the_road():
+    rng = np.random.default_rng(1)
+    pts, up = _scene(rng)  # the wall has twice the ground's points
+    plane = ransac_plane(pts, 100, 0.1, 45.0, np.random.default_rng(3))
+    assert np.degrees(np.arccos(plane.normal @ up)) < 0.02  # 3 cm noise, 1500 points over 80 m
+    assert plane.d == pytest.approx(6.0, abs=0.01)
+    assert np.count_nonzero(plane.inliers) >= 0.95 * 1500
+
+
+def test_nothing_flat_enough_gives_none():
+    rng = np.random.default_rng(2)
+    pts, _ = _scene(rng, 0, 2000)  # only the wall
+    assert ransac_plane(pts, 100, 0.1, 45.0, np.random.default_rng(0)) is None
+    # a 30° slope is refused under a 20° tilt limit, accepted under 45°
+    R30 = Rotation.from_euler("x", 30, degrees=True).as_matrix()
+    slope, _ = _scene(rng, 2000, 0, R=R30)
+    assert ransac_plane(slope, 100, 0.1, 20.0, np.random.default_rng(0)) is None
+    assert ransac_plane(slope, 100, 0.1, 45.0, np.random.default_rng(0)) is not None
+
+
+def test_ground_model_accumulates_then_detects_a_jump():
+    rng = np.random.default_rng(4)
+    gm = GroundModel(80, 0.1, 45.0, 0.3, np.random.default_rng(5))
+    for _ in range(3):
+        pts, up = _scene(rng, 1500, 300)
+        assert gm.fit(pts) is False
+    assert np.degrees(np.arccos(gm.normal @ up)) < 0.01
+    assert gm.sigma_deg() < 0.01
+    R_b = Rotation.from_euler("x", 1.0, degrees=True).as_matrix() @ R_TILT  # the mount tipped by 1°
+    jumped = [gm.fit(_scene(rng, 1500, 300, R=R_b)[0]) for _ in range(2)]
+    assert jumped == [False, True]  # one odd fit is not a jump, two are
+    assert np.degrees(np.arccos(gm.normal @ R_b[2])) < 0.02

@@ -1,0 +1,47 @@
+"""Range-image geometry: fast azimuth, beams from elevation, columns with per-beam phase."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from calib.rangeimage import BeamTable, ColumnModel, azimuth_rad, column_spacing_rad
+from tools.bench_calib import SyntheticRoad
+
+
+def test_azimuth_matches_arctan2():
+    rng = np.random.default_rng(0)
+    p = rng.normal(size=(100000, 2)).astype(np.float32) * 30
+    p[:8] = [[1, 0], [0, 1], [-1, 0], [0, -1], [1, 1], [-1, -1], [-1, 1], [1, -1]]
+    ref = np.mod(np.arctan2(p[:, 1].astype(np.float64), p[:, 0]), 2 * np.pi)
+    got = azimuth_rad(p[:, 0], p[:, 1]).astype(np.float64)
+    diff = np.abs((got - ref + np.pi) % (2 * np.pi) - np.pi)
+    assert diff.max() < 3.5e-5
+
+
+def test_beams_from_elevation_match_the_ring_index():
+    road = SyntheticRoad((4.0, 10.0, 6.0), beams=48, columns=512, range_noise_m=0.03)
+    s = road.frame(0.0, [])
+    sin_el = s.points[:, 2] / np.linalg.norm(s.points, axis=1)
+    table = BeamTable(sin_el)
+    seen = np.unique(s.ring)
+    assert table.n_beams == seen.size
+    # beams sorted by elevation: the table's index is the rank of the true ring among those seen
+    np.testing.assert_array_equal(table.ring(sin_el), np.searchsorted(seen, s.ring))
+
+
+def test_columns_recovered_with_per_beam_azimuth_offsets_and_dropouts():
+    rng = np.random.default_rng(1)
+    columns, rings = 1024, 16
+    offset = rng.uniform(-0.05, 0.05, rings)  # rad, like Ouster's beam azimuth angles
+    ring = np.repeat(np.arange(rings), columns)
+    col = np.tile(np.arange(columns), rings)
+    keep = rng.random(ring.size) > 0.3  # 30 % no-returns
+    ring, col = ring[keep], col[keep]
+    az = np.mod(2 * np.pi * col / columns + offset[ring], 2 * np.pi).astype(np.float32)
+    assert round(2 * np.pi / column_spacing_rad(az, ring)) == columns
+    cm = ColumnModel(columns, rings)
+    cm.learn(az, ring)
+    got = cm.column(az, ring)
+    shift = (got - col) % columns  # a ring's phase may absorb whole columns: a constant shift per ring
+    for r in range(rings):
+        assert np.unique(shift[ring == r]).size == 1
