@@ -96,9 +96,11 @@ class Estimate:
 
 @runtime_checkable
 class Calibrator(Protocol):
-    """An online calibrator: one `update` per frame, in time order."""
+    """An online calibrator: one `update` per frame, in time order. `oracle` says whether it reads
+    Scan.instance (true detections, ablation only); the loop hands instances to no other."""
 
     name: str
+    oracle: bool  # True: reads Scan.instance (true detections, ablation only); the loop passes it to no other
 
     def update(self, scan: Scan) -> Estimate: ...
 

@@ -35,6 +35,7 @@ class Wen2023:
     def __init__(self, **params: Any) -> None:
         self.params = Wen2023Params.from_overrides(**params)
         self.name = "wen2023-oracle" if self.params.oracle else "wen2023"
+        self.oracle = self.params.oracle  # the loop hands Scan.instance to oracle calibrators only
         self.reset()
 
     def reset(self) -> None:

@@ -17,6 +17,8 @@ def test_builtins_are_registered_and_satisfy_the_protocol():
     assert isinstance(cal, Calibrator) and cal.name == "wen2023"
     assert make_calibrator("wen2023-oracle").name == "wen2023-oracle"
     assert make_calibrator("wen2023", oracle=True).params.oracle
+    # the loop hands Scan.instance only to calibrators that say they are oracles
+    assert cal.oracle is False and make_calibrator("wen2023-oracle").oracle is True
 
 
 def test_unknown_name_lists_the_known_ones():
@@ -67,6 +69,7 @@ def test_entry_point_group_registers_a_third_party_calibrator(tmp_path, monkeypa
         "from calib import Estimate, Diagnostics\n"
         "class Third:\n"
         "    name = 'third'\n"
+        "    oracle = False\n"
         "    def __init__(self, **params):\n"
         "        self.params = params\n"
         "    def reset(self):\n"
