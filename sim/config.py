@@ -233,9 +233,6 @@ def _check_cross(s: Scenario, file: str) -> None:
             raise ScenarioError(f"{file}: road.path is required when road.kind = '{s.road.kind}'")
         if not s.road.reference_edge:
             raise ScenarioError(f"{file}: road.reference_edge is required when road.kind = '{s.road.kind}'")
-    for i, ev in enumerate(s.events):
-        if ev.at_s > s.duration_s:
-            raise _bad(file, f"events[{i}].at_s", ev.at_s, f"a time within the run [0, {s.duration_s:g}]")
 
 
 def parse_scenario(data: dict, file: str = "<scenario>") -> Scenario:

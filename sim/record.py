@@ -183,26 +183,28 @@ class RerunRecorder:
         if points_sensor is not None and self._log_heavy:
             calibrated = (points_sensor @ np.asarray(est.R, dtype=np.float32).T).astype(np.float32)
             self.rec.log("site/road/calibrated", rr.Points3D(calibrated, colors=[EST_COLOR], radii=[-1.0]))
-        self._diagnostics(getattr(est, "diagnostics", None))
+        self._diagnostics(est.diagnostics)
 
     def error(self, err_deg: float) -> None:
         self.rec.log("plots/err_deg", self.rr.Scalars(err_deg))
 
     def _diagnostics(self, diag: Any) -> None:
-        """Calibrator diagnostics, sensor frame → logged under the true sensor pose so they overlay the scan."""
+        """Calibrator diagnostics (calib.Diagnostics, sensor frame), logged under the true sensor pose so they
+        overlay the raw scan."""
         if diag is None or not self._log_heavy:
             return
         rr = self.rr
         base = "site/road/sensor_true/calib"
-        inliers = getattr(diag, "ground_inliers", None)
-        if inliers is not None and len(inliers):
+        inliers = diag.ground_inliers
+        if len(inliers):
             self.rec.log(f"{base}/ground_inliers", rr.Points3D(inliers, colors=[(250, 250, 90)], radii=[-2.0]))
-        tracks = getattr(diag, "tracks", None)
-        if tracks is not None and len(tracks):
-            ids, positions = zip(*[(str(t[0]), t[1]) for t in tracks])
-            self.rec.log(f"{base}/tracks", rr.Points3D(np.asarray(positions, np.float32), labels=list(ids),
+        if len(diag.track_ids):
+            self.rec.log(f"{base}/tracks", rr.Points3D(np.asarray(diag.track_positions, np.float32),
+                                                       labels=[str(i) for i in diag.track_ids],
                                                        colors=[(255, 80, 80)], radii=[0.4]))
-        trajectories = getattr(diag, "trajectories", None)
+        else:
+            self.rec.log(f"{base}/tracks", rr.Clear(recursive=False))
+        trajectories = diag.trajectories
         if trajectories:
             self.rec.log(f"{base}/trajectories",
                          rr.LineStrips3D([np.asarray(t, np.float32) for t in trajectories],

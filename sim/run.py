@@ -21,7 +21,7 @@ import numpy as np
 
 from sim.config import Scenario, to_toml
 from sim.record import NullRecorder, RerunRecorder
-from sim.score import MetricsWriter, PositioningScore, converged_after_vehicles, frame_row
+from sim.score import MetricsWriter, PositioningScore, converged_after_vehicles, frame_row, reconvergence
 
 
 @dataclass(frozen=True)
@@ -91,6 +91,7 @@ def run_scenario(scenario: Scenario, out_dir: Path | None = None, *, progress: b
     spec = get_sensor(scenario.sensor.model, base_dir)
     mount = MountSchedule(scenario.mount, scenario.events)
     calibrator = make_calibrator(scenario.calibrator.name, **scenario.calibrator.params)
+    oracle = calibrator.oracle  # the oracle (ablation) mode alone is handed the true instance labels
 
     out = run_dir(scenario, out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -116,6 +117,7 @@ def run_scenario(scenario: Scenario, out_dir: Path | None = None, *, progress: b
     metrics = MetricsWriter(out / "metrics.csv")
     positioning = PositioningScore()
     rows: list[dict] = []
+    max_in_view = 0
     bar = Progress(n_frames, progress)
     interrupted = False
     previous_sigterm = signal.signal(signal.SIGTERM, _raise_terminated)
@@ -137,11 +139,12 @@ def run_scenario(scenario: Scenario, out_dir: Path | None = None, *, progress: b
                 # calibrate: the calibrator sees the scan only (the oracle mode also gets instance labels)
                 est = calibrator.update(Scan(points=scan.points_sensor, time=scan.time_s, stamp=t_run_s,
                                              ring=scan.ring,
-                                             instance=scan.instance if calibrator.oracle else None))
+                                             instance=scan.instance if oracle else None))
                 # score
                 row = frame_row(frame, t_run_s, est, R_true, true_rpy)
                 metrics.write(row)
                 rows.append(row)
+                max_in_view = max(max_in_view, len(np.unique(scan.instance[scan.instance >= 0])))
                 if est.ready:
                     positioning.add(scan.points_sensor, scan.instance, R_true, np.asarray(est.R))
                 # record
@@ -164,13 +167,13 @@ def run_scenario(scenario: Scenario, out_dir: Path | None = None, *, progress: b
         metrics.close()
         recorder.close()
         summary = _summary(scenario, rows, positioning, time.perf_counter() - wall_t0, complete=not interrupted,
-                           oracle=calibrator.oracle)
+                           oracle=oracle, max_in_view=max_in_view)
         (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n", encoding="utf-8")
     return RunResult(out_dir=out, frames=len(rows), interrupted=interrupted, summary=summary)
 
 
 def _summary(scenario: Scenario, rows: list[dict], positioning: PositioningScore, wall_s: float, *,
-             complete: bool, oracle: bool) -> dict:
+             complete: bool, oracle: bool, max_in_view: int) -> dict:
     sim_duration_s = len(rows) / scenario.sensor.rate_hz
     last = rows[-1] if rows else None
     final = None
@@ -187,9 +190,10 @@ def _summary(scenario: Scenario, rows: list[dict], positioning: PositioningScore
         "wall_s": round(wall_s, 3),
         "realtime_factor": round(sim_duration_s / wall_s, 3) if wall_s > 0 else None,
         "vehicles_fitted": last["vehicles_fitted"] if last else 0,
+        "max_vehicles_in_view": max_in_view,
         "complete": complete,
         "final": final,
         "converged_after_vehicles": converged_after_vehicles(rows),
         "positioning": positioning.summary(),
-        "events": [dataclasses.asdict(e) for e in scenario.events],
+        "events": [{**dataclasses.asdict(e), "response": reconvergence(rows, e.at_s)} for e in scenario.events],
     }

@@ -111,3 +111,27 @@ class PositioningScore:
             out[key] = {"longitudinal_rmse_m": round(float(rmse[0]), 6), "lateral_rmse_m": round(float(rmse[1]), 6),
                         "vertical_rmse_m": round(float(rmse[2]), 6)}
         return out
+
+
+def reconvergence(rows: list[dict], at_s: float, threshold_deg: float = CONVERGED_DEG) -> dict | None:
+    """How a calibrator answered a mount change at `at_s`: the error just before, at and at worst after it,
+    and the vehicles fitted (counted from the fewest after the change, as a calibrator may restart its count)
+    and seconds until err_deg stayed ≤ threshold to the end (None: never)."""
+    before = [r for r in rows if r["sim_time_s"] < at_s - 1e-9]
+    after = [r for r in rows if r["sim_time_s"] >= at_s - 1e-9]
+    if not after:
+        return None
+    settled = None
+    for r in reversed(after):
+        if r["err_deg"] is None or r["err_deg"] > threshold_deg:
+            break
+        settled = r
+    errs = [r["err_deg"] for r in after if r["err_deg"] is not None]
+    out = {"at_s": at_s, "err_before_deg": before[-1]["err_deg"] if before else None,
+           "err_at_deg": after[0]["err_deg"], "peak_err_deg": max(errs) if errs else None,
+           "reconverged_after_vehicles": None, "reconverged_after_s": None}
+    if settled is not None:
+        upto = [r for r in after if r["frame"] <= settled["frame"]]
+        out["reconverged_after_vehicles"] = settled["vehicles_fitted"] - min(r["vehicles_fitted"] for r in upto)
+        out["reconverged_after_s"] = round(settled["sim_time_s"] - at_s, 6)
+    return out

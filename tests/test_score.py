@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from sim.frames import R_from_rpy_deg, geodesic_deg
-from sim.score import PositioningScore, converged_after_vehicles, frame_row
+from sim.score import PositioningScore, converged_after_vehicles, frame_row, reconvergence
 
 
 def _est(rpy, n, ready=True):
@@ -57,3 +57,14 @@ def test_positioning_rmse_is_zero_with_the_true_rotation_and_grows_with_error():
     expected = np.sqrt(np.mean((horiz * np.radians(1.0)) ** 2))
     total = np.hypot(s["calibrated"]["lateral_rmse_m"], s["calibrated"]["longitudinal_rmse_m"])
     assert total == pytest.approx(expected, rel=1e-3)
+
+
+def test_reconvergence_counts_vehicles_from_the_restart():
+    rows = [{"frame": i, "sim_time_s": 0.1 * i, "vehicles_fitted": n, "err_deg": e} for i, (n, e) in enumerate(
+        [(10, 0.02), (10, 0.02), (10, 2.5), (0, None), (1, 0.4), (3, 0.08), (4, 0.2), (6, 0.05), (8, 0.03)])]
+    rc = reconvergence(rows, at_s=0.2)
+    assert rc["err_before_deg"] == 0.02 and rc["err_at_deg"] == 2.5 and rc["peak_err_deg"] == 2.5
+    assert rc["reconverged_after_vehicles"] == 6  # from the restart at 0 to the 6th vehicle, stays <= 0.1
+    assert rc["reconverged_after_s"] == pytest.approx(0.5)
+    never = reconvergence(rows[:7], at_s=0.2)
+    assert never["reconverged_after_vehicles"] is None

@@ -37,13 +37,12 @@ def read_metrics(run_dir: Path) -> list[dict]:
 
 
 def rows_per_vehicle(rows: list[dict]) -> list[dict]:
-    """The estimate right after each newly fitted vehicle count: one row per count, first frame it was reached."""
-    table, seen = [], set()
+    """Row k-1 is the estimate once k vehicles were fitted: the first ready frame with at least k (two vehicles
+    finishing in one frame share it)."""
+    table: list[dict] = []
     for r in rows:
-        n = r["vehicles_fitted"]
-        if r["ready"] and n > 0 and n not in seen:
-            seen.add(n)
-            table.append(r)
+        while r["ready"] and r["vehicles_fitted"] > len(table):
+            table.append({**r, "vehicles_fitted": len(table) + 1})
     return table
 
 
@@ -105,27 +104,21 @@ def plot_convergence(rows: list[dict], path: Path, title: str) -> None:
     plt.close(fig)
 
 
-def events_report(rows: list[dict], summary: dict) -> str:
+def events_report(summary: dict) -> str:
     """For each bump: the error just before, at and after it, and the vehicles it took to re-converge."""
     lines = []
+    fmt = lambda x: "n/a" if x is None else f"{x:.4f}"
     for ev in summary.get("events", []):
-        at = ev["at_s"]
-        before = [r for r in rows if r["sim_time_s"] < at and r["err_deg"] is not None]
-        after = [r for r in rows if r["sim_time_s"] >= at]
-        if not after:
+        rc = ev.get("response")
+        if rc is None:
             continue
-        n_at = after[0]["vehicles_fitted"]
-        peak = max((r["err_deg"] for r in after if r["err_deg"] is not None), default=None)
-        reconverged = next((r for r in after if r["err_deg"] is not None and r["err_deg"] <= 0.1
-                            and all(x["err_deg"] is not None and x["err_deg"] <= 0.1
-                                    for x in after if x["frame"] >= r["frame"])), None)
-        fmt = lambda x: "n/a" if x is None else f"{x:.4f}"  # noqa: E731
         lines.append(
-            f"bump at {at:g} s (d roll {ev['droll_deg']:g}, d pitch {ev['dpitch_deg']:g}, d yaw {ev['dyaw_deg']:g} deg):"
-            f" err before {fmt(before[-1]['err_deg'] if before else None)} deg, at {fmt(after[0]['err_deg'])} deg,"
-            f" peak {fmt(peak)} deg, final {fmt(rows[-1]['err_deg'])} deg; "
-            + (f"re-converged (<= 0.1 deg for good) after {reconverged['vehicles_fitted'] - n_at} more vehicles"
-               f" ({reconverged['sim_time_s'] - at:.1f} s)" if reconverged else "not re-converged by the end"))
+            f"bump at {ev['at_s']:g} s (d roll {ev['droll_deg']:g}, d pitch {ev['dpitch_deg']:g}, "
+            f"d yaw {ev['dyaw_deg']:g} deg): err before {fmt(rc['err_before_deg'])} deg, at {fmt(rc['err_at_deg'])}"
+            f" deg, peak {fmt(rc['peak_err_deg'])} deg; "
+            + (f"re-converged (<= 0.1 deg for good) after {rc['reconverged_after_vehicles']} vehicles"
+               f" ({rc['reconverged_after_s']:.1f} s)" if rc["reconverged_after_vehicles"] is not None
+               else "not re-converged by the end"))
     return "\n".join(lines)
 
 
@@ -141,7 +134,7 @@ def report(run_dir: Path) -> str:
              + ("" if summary.get("complete", True) else " (INTERRUPTED: complete = false)"), table(rows)]
     if summary.get("converged_after_vehicles") is not None:
         parts.append(f"converged (err <= 0.1 deg for good) after {summary['converged_after_vehicles']} vehicles")
-    ev = events_report(rows, summary)
+    ev = events_report(summary)
     if ev:
         parts.append(ev)
     pos = summary.get("positioning", {})
