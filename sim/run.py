@@ -16,6 +16,7 @@ import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -73,44 +74,73 @@ class Progress:
             sys.stderr.write("\n")
 
 
-def run_scenario(scenario: Scenario, out_dir: Path | None = None, *, progress: bool = True) -> RunResult:
-    """Run `scenario` for its duration; writes scenario.toml, metrics.csv, summary.json, recording.rrd."""
-    # Heavy imports here: the CLI validates before paying for them.
-    from calib import Scan, make_calibrator
+class StageClock:
+    """Wall time per loop stage: `lap(stage)` charges the time since the previous lap to `stage`."""
+
+    def __init__(self) -> None:
+        self.seconds: dict[str, float] = {}
+        self._t = time.perf_counter()
+
+    def lap(self, stage: str) -> None:
+        now = time.perf_counter()
+        self.seconds[stage] = self.seconds.get(stage, 0.0) + now - self._t
+        self._t = now
+
+
+@dataclass(frozen=True)
+class World:
+    """What a run builds once: the network, the mount site and its truth over time, the scene, the LiDAR."""
+
+    network: Any
+    site: Any
+    mount: Any
+    scene: Any
+    lidar: Any
+
+
+def build_world(scenario: Scenario, rng: dict[str, np.random.Generator]) -> World:
+    """Network (netconvert, cached) → mount site → static scene → LiDAR with its cached background."""
     from sim.lidar import Lidar
     from sim.mount import MountSchedule
     from sim.network import build_network
-    from sim.pcd import write_pcd
     from sim.scene import build_static_scene
     from sim.sensors import get_sensor
     from sim.site import mount_site
-    from sim.traffic import TrafficSim
     from sim.vehicles import vehicle_templates
 
     base_dir = Path(scenario.source).parent if scenario.source and not scenario.source.startswith("<") else None
     spec = get_sensor(scenario.sensor.model, base_dir)
     mount = MountSchedule(scenario.mount, scenario.events)
-    calibrator = make_calibrator(scenario.calibrator.name, **scenario.calibrator.params)
-    oracle = calibrator.oracle  # the oracle (ablation) mode alone is handed the true instance labels
-
-    out = run_dir(scenario, out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "scenario.toml").write_text(to_toml(scenario), encoding="utf-8")
-    rng = seeds(scenario.seed)
-
-    # The world, built once.
     network = build_network(scenario)
     site = mount_site(network, scenario.mount)
     scene = build_static_scene(network.net_path, scenario.road.environment, rng["scene"],
                                focus_world=site.sensor_origin_world)
     lidar = Lidar(spec, scenario.sensor, scene, vehicle_templates(), site.sensor_origin_world,
                   site.road_frame.R_world_road, rng["lidar"])
+    return World(network=network, site=site, mount=mount, scene=scene, lidar=lidar)
+
+
+def run_scenario(scenario: Scenario, out_dir: Path | None = None, *, progress: bool = True) -> RunResult:
+    """Run `scenario` for its duration; writes scenario.toml, metrics.csv, summary.json, recording.rrd."""
+    # Heavy imports here: the CLI validates before paying for them.
+    from calib import Scan, make_calibrator
+    from sim.pcd import write_pcd
+    from sim.traffic import TrafficSim
+
+    t_build = time.perf_counter()
+    calibrator = make_calibrator(scenario.calibrator.name, **scenario.calibrator.params)
+    oracle = calibrator.oracle  # the oracle (ablation) mode alone is handed the true instance labels
+    world = build_world(scenario, seeds(scenario.seed))
+    out = run_dir(scenario, out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "scenario.toml").write_text(to_toml(scenario), encoding="utf-8")
     recorder = (RerunRecorder(out / "recording.rrd", f"{scenario.name}-{scenario.seed}",
                               every_n_frames=scenario.output.rrd_every_n_frames)
                 if scenario.output.rrd else NullRecorder())
-    recorder.static_scene(scene, site)
+    recorder.static_scene(world.scene, world.site)
     if scenario.output.export_frames:
         (out / "frames").mkdir(exist_ok=True)
+    build_s = time.perf_counter() - t_build
 
     frame_period_s = 1.0 / scenario.sensor.rate_hz
     n_frames = math.floor(scenario.duration_s * scenario.sensor.rate_hz + 1e-9)
@@ -121,9 +151,9 @@ def run_scenario(scenario: Scenario, out_dir: Path | None = None, *, progress: b
     bar = Progress(n_frames, progress)
     interrupted = False
     previous_sigterm = signal.signal(signal.SIGTERM, _raise_terminated)
-    wall_t0 = time.perf_counter()
+    clock = StageClock()
     try:
-        with TrafficSim(scenario, network, seed=scenario.seed) as traffic:
+        with TrafficSim(scenario, world.network, seed=scenario.seed) as traffic:
             t_start_s = traffic.time_s
             before = after = traffic.states()
             for frame in range(n_frames):
@@ -132,24 +162,27 @@ def run_scenario(scenario: Scenario, out_dir: Path | None = None, *, progress: b
                 # simulate: SUMO steps until the revolution's end is bracketed by two snapshots
                 while after.time_s < stamp_s + frame_period_s - 1e-9:
                     before, after = after, traffic.step()
+                clock.lap("simulate")
                 # scan: the mis-mount of this frame, vehicles placed at each firing time
-                R_true = mount.R_road_sensor(t_run_s)
-                true_rpy = mount.rpy_deg(t_run_s)
-                scan = lidar.scan(stamp_s, R_true, before, after)
+                R_true = world.mount.R_road_sensor(t_run_s)
+                true_rpy = world.mount.rpy_deg(t_run_s)
+                scan = world.lidar.scan(stamp_s, R_true, before, after)
+                clock.lap("scan")
                 # calibrate: the calibrator sees the scan only (the oracle mode also gets instance labels)
                 est = calibrator.update(Scan(points=scan.points_sensor, time=scan.time_s, stamp=t_run_s,
-                                             ring=scan.ring,
-                                             instance=scan.instance if oracle else None))
-                # score
+                                             ring=scan.ring, instance=scan.instance if oracle else None))
+                clock.lap("calibrate")
+                # score: against this frame's truth
                 row = frame_row(frame, t_run_s, est, R_true, true_rpy)
                 metrics.write(row)
                 rows.append(row)
                 max_in_view = max(max_in_view, len(np.unique(scan.instance[scan.instance >= 0])))
                 if est.ready:
                     positioning.add(scan.points_sensor, scan.instance, R_true, np.asarray(est.R))
+                clock.lap("score")
                 # record
                 recorder.frame(frame, t_run_s)
-                recorder.vehicles(after, site.sensor_origin_world)
+                recorder.vehicles(after, world.site.sensor_origin_world)
                 recorder.truth(R_true, true_rpy)
                 recorder.scan(scan.points_sensor, scan.label, scan.intensity)
                 recorder.estimate(est, scan.points_sensor)
@@ -157,6 +190,7 @@ def run_scenario(scenario: Scenario, out_dir: Path | None = None, *, progress: b
                     recorder.error(row["err_deg"])
                 if scenario.output.export_frames:
                     write_pcd(out / "frames" / f"{frame:06d}.pcd", scan)
+                clock.lap("record")
                 bar.update(frame + 1, f"vehicles fitted {row['vehicles_fitted']}"
                            + (f"  err {row['err_deg']:.3f} deg" if row["err_deg"] is not None else ""))
     except (KeyboardInterrupt, _Terminated):
@@ -166,15 +200,18 @@ def run_scenario(scenario: Scenario, out_dir: Path | None = None, *, progress: b
         bar.close()
         metrics.close()
         recorder.close()
-        summary = _summary(scenario, rows, positioning, time.perf_counter() - wall_t0, complete=not interrupted,
-                           oracle=oracle, max_in_view=max_in_view)
+        world.lidar.close()
+        summary = _summary(scenario, rows, positioning, clock, build_s, complete=not interrupted, oracle=oracle,
+                           max_in_view=max_in_view)
         (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n", encoding="utf-8")
     return RunResult(out_dir=out, frames=len(rows), interrupted=interrupted, summary=summary)
 
 
-def _summary(scenario: Scenario, rows: list[dict], positioning: PositioningScore, wall_s: float, *,
-             complete: bool, oracle: bool, max_in_view: int) -> dict:
+def _summary(scenario: Scenario, rows: list[dict], positioning: PositioningScore, clock: StageClock,
+             build_s: float, *, complete: bool, oracle: bool, max_in_view: int) -> dict:
+    """summary.json (DESIGN.md); wall_s and realtime_factor are the frame loop's (the world build apart)."""
     sim_duration_s = len(rows) / scenario.sensor.rate_hz
+    wall_s = sum(clock.seconds.values())
     last = rows[-1] if rows else None
     final = None
     if last is not None and last["ready"]:
@@ -189,6 +226,8 @@ def _summary(scenario: Scenario, rows: list[dict], positioning: PositioningScore
         "sim_duration_s": sim_duration_s,
         "wall_s": round(wall_s, 3),
         "realtime_factor": round(sim_duration_s / wall_s, 3) if wall_s > 0 else None,
+        "build_s": round(build_s, 3),
+        "stage_wall_s": {stage: round(s, 3) for stage, s in clock.seconds.items()},
         "vehicles_fitted": last["vehicles_fitted"] if last else 0,
         "max_vehicles_in_view": max_in_view,
         "complete": complete,

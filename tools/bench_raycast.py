@@ -72,10 +72,20 @@ def _interleaved_median_s(fn_a, fn_b, reps: int) -> tuple[float, float]:
     return float(np.median(times_a)), float(np.median(times_b))
 
 
-def bench_case(name: str, model: str, columns: int, threads: int, world, states, reps: int) -> dict:
+def raw_embree_scene(scene, vehicles_mesh, origin_world: np.ndarray):
+    """ONE embreex scene of the static scene and every placed vehicle, in the sensor-local frame (world −
+    origin_world): the baseline a raw cast runs on. Returns (scene, triangle count)."""
     from embreex import rtcore_scene as rtcs
     from embreex.mesh_construction import TriangleMesh
 
+    verts = np.vstack([scene.vertices_world, vehicles_mesh.vertices]) - origin_world
+    faces = np.vstack([scene.faces, vehicles_mesh.faces + len(scene.vertices_world)])
+    raw = rtcs.EmbreeScene()
+    TriangleMesh(raw, verts.astype(np.float32), faces.astype(np.int32))
+    return raw, len(faces)
+
+
+def bench_case(name: str, model: str, columns: int, threads: int, world, states, reps: int) -> dict:
     from sim.config import SensorConfig
     from sim.frames import R_from_rpy_deg
     from sim.lidar import Lidar
@@ -91,11 +101,7 @@ def bench_case(name: str, model: str, columns: int, threads: int, world, states,
                   np.random.default_rng(1))
     frame = lidar.scan(0.0, R_road_sensor, s0, s1)  # warm-up: casts and caches the static background
     # (a) the same rays on one committed scene: static + every vehicle at its pose (sensor-local frame)
-    cars = place_vehicles(templates, s0)
-    verts = np.vstack([scene.vertices_world, cars.vertices]) - site.sensor_origin_world
-    faces = np.vstack([scene.faces, cars.faces + len(scene.vertices_world)])
-    raw = rtcs.EmbreeScene()
-    TriangleMesh(raw, verts.astype(np.float32), faces.astype(np.int32))
+    raw, n_triangles = raw_embree_scene(scene, place_vehicles(templates, s0), site.sensor_origin_world)
     dirs = lidar._background.dirs_local
     origins = np.zeros_like(dirs)
     raw.run(origins[:1], dirs[:1], output=1)  # commit (BVH build) outside the timing
@@ -104,7 +110,7 @@ def bench_case(name: str, model: str, columns: int, threads: int, world, states,
     lidar.close()
     rays = len(dirs)
     return {"case": name, "rays": rays, "threads": threads, "points": len(frame),
-            "vehicle_points": int((frame.label == 4).sum()), "triangles": len(faces),
+            "vehicle_points": int((frame.label == 4).sum()), "triangles": n_triangles,
             "raw_ms": round(t_raw * 1e3, 2), "project_ms": round(t_project * 1e3, 2),
             "raw_mrays_s": round(rays / t_raw / 1e6, 2), "project_mrays_s": round(rays / t_project / 1e6, 2),
             "ratio": round(t_project / t_raw, 3)}

@@ -1,0 +1,143 @@
+"""`roadcal bench loop`: the real-time factor of the whole closed loop against its raw stage costs.
+
+The loop (SUMO + scan + calibrate + score, and recording when on) runs through `run_scenario`, exactly as
+`roadcal run` does. The baseline, measured in the same process on the same scenario, is the sum of the raw
+costs of the same stages:
+  SUMO   — `libsumo.simulationStep()` alone for the same steps (no state read-out);
+  cast   — one raw embreex `run(output=1)` of the frame's rays on one committed scene with every vehicle
+           at its pose (the physical limit of the ray casting; the BVH build is not charged);
+  calib  — one numpy range-image comparison of the frame's points (tools/bench_calib.baseline_pass);
+  record — (recording on only) the raw scan logged as one rerun Points3D per logged frame.
+ratio = loop wall time / baseline; realtime_factor = simulated seconds / loop wall seconds.
+
+Cases: the default scenario (scenarios/straight.toml) and OS1-128 2048×10 with ~40 vehicles (a 3+3-lane
+two-way road at 4000 veh/h per direction), each with recording off (the headline) and on.
+
+    python -m tools.bench_loop [--duration S] [--json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+HEADLINE = "os1-128 2048x10, ~40 vehicles, recording off"
+
+
+def _scenarios(duration_s: float):
+    from sim.config import load_scenario, with_overrides
+    from tools.cli import catalogue_dir
+
+    default = load_scenario(catalogue_dir() / "straight.toml")
+    busy = with_overrides(default, **{"name": "straight-os1-128-busy", "sensor.model": "ouster-os1-128",
+                                      "sensor.columns": 2048, "road.bidirectional": True,
+                                      "traffic.flow_veh_h": 4000.0})
+    return [("default scenario (os1-64 1024x10)", with_overrides(default, duration_s=duration_s)),
+            ("os1-128 2048x10, ~40 vehicles", with_overrides(busy, duration_s=duration_s))]
+
+
+def _raw_sumo_s(scenario, world) -> float:
+    """libsumo.simulationStep() alone, for the run's steps."""
+    import libsumo
+
+    from sim.traffic import TrafficSim
+
+    steps = round(scenario.duration_s / scenario.step_s)
+    with TrafficSim(scenario, world.network, seed=scenario.seed):
+        t0 = time.perf_counter()
+        for _ in range(steps):
+            libsumo.simulationStep()
+        return time.perf_counter() - t0
+
+
+def _raw_frame_costs_s(scenario, world, reps: int = 7) -> tuple[float, float, float, int, int]:
+    """Median raw cast, calib floor and rerun log of one busy frame; also its rays and vehicle count."""
+    import rerun as rr
+
+    from sim.traffic import TrafficSim
+    from sim.vehicles import place_vehicles, vehicle_templates
+    from tools.bench_calib import baseline_pass
+    from tools.bench_raycast import raw_embree_scene
+
+    with TrafficSim(scenario, world.network, seed=scenario.seed) as traffic:
+        before = traffic.states()
+        after = traffic.step()
+    R = world.mount.R_road_sensor(0.0)
+    frame = world.lidar.scan(after.time_s - scenario.step_s, R, before, after)
+    scene, _ = raw_embree_scene(world.scene, place_vehicles(vehicle_templates(), after),
+                                world.site.sensor_origin_world)
+    dirs = world.lidar._background.dirs_local
+    origins = np.zeros_like(dirs)
+    scene.run(origins[:1], dirs[:1], output=1)  # BVH build, not charged
+    background = np.full((int(frame.ring.max()) + 1, scenario.sensor.columns), 200.0, np.float32)
+    rec = rr.RecordingStream("roadcal-bench", send_properties=False)
+    with tempfile.TemporaryDirectory() as tmp:
+        rec.save(str(Path(tmp) / "raw.rrd"))
+        cast, calib, record = [], [], []
+        for _ in range(reps):
+            t0 = time.perf_counter()
+            scene.run(origins, dirs, output=1)
+            t1 = time.perf_counter()
+            baseline_pass(frame.points_sensor, frame.ring, background)
+            t2 = time.perf_counter()
+            rec.log("scan", rr.Points3D(frame.points_sensor))
+            t3 = time.perf_counter()
+            cast.append(t1 - t0)
+            calib.append(t2 - t1)
+            record.append(t3 - t2)
+        rec.flush()
+        rec.disconnect()
+    return (float(np.median(cast)), float(np.median(calib)), float(np.median(record)), len(dirs), len(after))
+
+
+def bench_case(name: str, scenario, rrd: bool) -> dict:
+    from sim.config import with_overrides
+    from sim.run import build_world, run_scenario, seeds
+
+    scenario = with_overrides(scenario, **{"output.rrd": rrd})
+    world = build_world(scenario, seeds(scenario.seed))
+    sumo_s = _raw_sumo_s(scenario, world)
+    cast_s, calib_s, record_s, rays, vehicles = _raw_frame_costs_s(scenario, world)
+    world.lidar.close()
+    with tempfile.TemporaryDirectory() as tmp:
+        result = run_scenario(scenario, Path(tmp), progress=False)
+    s = result.summary
+    frames = s["frames"]
+    logged = -(-frames // scenario.output.rrd_every_n_frames) if rrd else 0
+    baseline_s = sumo_s + frames * (cast_s + calib_s) + logged * record_s
+    return {"case": f"{name}, recording {'on' if rrd else 'off'}", "frames": frames, "rays": rays,
+            "vehicles_on_road": vehicles, "sim_s": s["sim_duration_s"], "loop_s": s["wall_s"],
+            "realtime_factor": s["realtime_factor"], "stage_s": s["stage_wall_s"],
+            "baseline_s": round(baseline_s, 3), "baseline_realtime_factor": round(s["sim_duration_s"] / baseline_s, 2),
+            "ratio": round(s["wall_s"] / baseline_s, 3)}
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="roadcal bench loop", description=__doc__.split("\n")[0])
+    parser.add_argument("--duration", type=float, default=20.0, help="simulated seconds per case")
+    parser.add_argument("--json", action="store_true", help="print one JSON object of the figures")
+    args = parser.parse_args(argv)
+    cases = [bench_case(name, scenario, rrd) for name, scenario in _scenarios(args.duration)
+             for rrd in (False, True)]
+    head = next(c for c in cases if c["case"] == HEADLINE)
+    if args.json:
+        print(json.dumps({"bench": "loop", "case": HEADLINE, "ratio": head["ratio"],
+                          "realtime_factor": head["realtime_factor"], "cases": cases}))
+        return 0
+    print(f"{'case':55s} {'RTF':>7s} {'raw RTF':>8s} {'ratio':>6s}  stages [s]")
+    for c in cases:
+        stages = " ".join(f"{k} {v:.2f}" for k, v in c["stage_s"].items())
+        print(f"{c['case']:55s} {c['realtime_factor']:7.2f} {c['baseline_realtime_factor']:8.2f} "
+              f"{c['ratio']:6.2f}  {stages}")
+    print(f"headline ({HEADLINE}): {head['realtime_factor']:.1f}x real time, ratio {head['ratio']:.2f} "
+          "(targets: >= 10x real time recording off, >= 3x on)")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
