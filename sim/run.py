@@ -33,12 +33,9 @@ class RunResult:
     summary: dict
 
 
-class _Terminated(Exception):
-    """SIGTERM, turned into an exception so the loop unwinds and flushes like on Ctrl-C."""
-
-
-def _raise_terminated(signum, frame):
-    raise _Terminated()
+def _sigterm_as_interrupt(signum, frame):
+    """SIGTERM unwinds the run like Ctrl-C, so outputs are flushed the same way."""
+    raise KeyboardInterrupt
 
 
 def run_dir(scenario: Scenario, out_dir: Path | None) -> Path:
@@ -121,8 +118,16 @@ def build_world(scenario: Scenario, rng: dict[str, np.random.Generator]) -> Worl
 
 
 def run_scenario(scenario: Scenario, out_dir: Path | None = None, *, progress: bool = True) -> RunResult:
-    """Run `scenario` for its duration; writes scenario.toml, metrics.csv, summary.json, recording.rrd."""
-    # Heavy imports here: the CLI validates before paying for them.
+    """Run `scenario` for its duration; writes scenario.toml, metrics.csv, summary.json, recording.rrd.
+    Ctrl-C or SIGTERM ends it early with every output flushed (`complete: false`, `interrupted`)."""
+    previous_sigterm = signal.signal(signal.SIGTERM, _sigterm_as_interrupt)
+    try:
+        return _run(scenario, out_dir, progress)
+    finally:
+        signal.signal(signal.SIGTERM, previous_sigterm)
+
+
+def _run(scenario: Scenario, out_dir: Path | None, progress: bool) -> RunResult:
     from calib import Scan, make_calibrator
     from sim.pcd import write_pcd
     from sim.traffic import TrafficSim
@@ -150,7 +155,6 @@ def run_scenario(scenario: Scenario, out_dir: Path | None = None, *, progress: b
     max_in_view = 0
     bar = Progress(n_frames, progress)
     interrupted = False
-    previous_sigterm = signal.signal(signal.SIGTERM, _raise_terminated)
     clock = StageClock()
     try:
         with TrafficSim(scenario, world.network, seed=scenario.seed) as traffic:
@@ -193,10 +197,9 @@ def run_scenario(scenario: Scenario, out_dir: Path | None = None, *, progress: b
                 clock.lap("record")
                 bar.update(frame + 1, f"vehicles fitted {row['vehicles_fitted']}"
                            + (f"  err {row['err_deg']:.3f} deg" if row["err_deg"] is not None else ""))
-    except (KeyboardInterrupt, _Terminated):
+    except KeyboardInterrupt:
         interrupted = True
     finally:
-        signal.signal(signal.SIGTERM, previous_sigterm)
         bar.close()
         metrics.close()
         recorder.close()

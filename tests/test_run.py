@@ -126,7 +126,7 @@ def test_sigterm_flushes_parsable_metrics_and_incomplete_summary(tmp_path):
     deadline = time.monotonic() + 90
     while time.monotonic() < deadline:  # wait until frames are being written
         metrics = out / "metrics.csv"
-        if metrics.is_file() and metrics.read_text().count("\n") > 20:
+        if metrics.is_file() and metrics.read_text().count("\n") > 21:  # header + 21 rows
             break
         time.sleep(0.2)
     proc.send_signal(signal.SIGTERM)

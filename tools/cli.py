@@ -68,7 +68,10 @@ def _cmd_run(args: argparse.Namespace) -> int:
         scenario = with_overrides(scenario, **overrides)
     from sim.run import run_scenario
 
+    from tools.report import run_summary
+
     result = run_scenario(scenario, out_dir=args.out, progress=not args.quiet)
+    print(run_summary(result.summary, result.out_dir))
     return EXIT_INTERRUPTED if result.interrupted else EXIT_OK
 
 
@@ -127,10 +130,8 @@ def main(argv: list[str] | None = None) -> int:
         args = _parser().parse_args(["run", *(argv or [])])
     from sim.errors import ScenarioError
 
-    try:
-        from calib import CalibConfigError
-    except ImportError:  # calib not built yet in this tree
-        CalibConfigError = ScenarioError
+    from calib import CalibConfigError
+
     try:
         return COMMANDS[args.command](args)
     except (ScenarioError, CalibConfigError) as exc:

@@ -146,3 +146,31 @@ def report(run_dir: Path) -> str:
                          f"{p['vertical_rmse_m']:>9.3f}")
     parts.append(f"wrote {run_dir / 'convergence.png'}")
     return "\n".join(parts)
+
+
+def run_summary(summary: dict, out_dir: Path) -> str:
+    """The short table `roadcal run` ends with."""
+    lines = [f"{summary['name']}: {summary['frames']} frames ({summary['sim_duration_s']:g} s simulated) in "
+             f"{summary['wall_s']:.1f} s, {summary['realtime_factor']:.1f}x real time; "
+             f"{summary['vehicles_fitted']} vehicles fitted" + ("" if summary["complete"] else "  [INTERRUPTED]")]
+    final = summary["final"]
+    if final is None:
+        lines.append("no estimate yet (too few vehicles fitted)")
+    else:
+        lines.append(f"{'':>10} {'roll_deg':>10} {'pitch_deg':>10} {'yaw_deg':>10}")
+        for key in ("est", "true"):
+            v = final[key]
+            lines.append(f"{key:>10} {v['roll_deg']:>10.4f} {v['pitch_deg']:>10.4f} {v['yaw_deg']:>10.4f}")
+        conv = summary["converged_after_vehicles"]
+        lines.append(f"error {final['err_deg']:.4f} deg; "
+                     + (f"converged (<= 0.1 deg) after {conv} vehicles" if conv is not None else "not converged"))
+    pos = summary["positioning"]
+    if "calibrated" in pos:
+        lines.append("vehicle position RMSE lateral / longitudinal / vertical [m]: uncalibrated "
+                     + " / ".join(f"{pos['uncalibrated'][k]:.3f}" for k in ("lateral_rmse_m", "longitudinal_rmse_m",
+                                                                          "vertical_rmse_m"))
+                     + ", calibrated "
+                     + " / ".join(f"{pos['calibrated'][k]:.3f}" for k in ("lateral_rmse_m", "longitudinal_rmse_m",
+                                                                        "vertical_rmse_m")))
+    lines.append(f"outputs in {out_dir}; `roadcal report {out_dir}` for the table and convergence.png")
+    return "\n".join(lines)
