@@ -67,7 +67,6 @@ def _cmd_run(args: argparse.Namespace) -> int:
     if overrides:
         scenario = with_overrides(scenario, **overrides)
     from sim.run import run_scenario
-
     from tools.report import run_summary
 
     result = run_scenario(scenario, out_dir=args.out, progress=not args.quiet)
@@ -128,9 +127,8 @@ def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     if args.command is None:
         args = _parser().parse_args(["run", *(argv or [])])
-    from sim.errors import ScenarioError
-
     from calib import CalibConfigError
+    from sim.errors import ScenarioError
 
     try:
         return COMMANDS[args.command](args)
