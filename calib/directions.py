@@ -19,10 +19,14 @@ import numpy as np
 
 @dataclass(frozen=True)
 class VehicleDirection:
-    direction: np.ndarray  # (3,) unit, sensor frame, sign of travel
+    direction: np.ndarray  # (3,) unit, sensor frame, sign of travel: the line through the trajectory
     span_m: float
-    rms_m: float
+    rms_m: float  # RMS distance of the positions from that line, metres
     speed_mps: float
+    tangent: np.ndarray | None = None  # (3,) unit: tangent of an in-plane circle at the sensor's station
+    curve_rms_m: float = float("inf")  # RMS residual of that circle, metres
+    curved: bool = False  # the parabola's curvature is significant (> 4 sigma) and its radius < 5 km
+    bend_sign: float = 0.0  # +1: the trajectory bends towards the sensor, -1: away (direction-free)
 
 
 def _line(positions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -34,11 +38,15 @@ def _line(positions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return c, u, rel - np.outer(rel @ u, u)
 
 
-def track_direction(positions: np.ndarray, times: np.ndarray) -> VehicleDirection | None:
+def track_direction(positions: np.ndarray, times: np.ndarray,
+                    normal: np.ndarray | None = None) -> VehicleDirection | None:
     """positions : (m, 3) float64 sensor frame, metres; times : (m,) s. None with fewer than 3 positions.
 
     The line is refitted once without positions off it by more than 3 robust sigmas (floor 2 cm): the
     ends of a track are often a vehicle half inside the field of view, whose tracked point is off.
+    With the road normal given, a circle in the road plane is fitted too, and its tangent taken where it
+    passes the sensor: on a bend the road frame's X is the tangent at the mount station, which a chord
+    through the whole trajectory is not. `curved` says whether a parabola's curvature term is significant.
     """
     if positions.shape[0] < 3:
         return None
@@ -53,11 +61,42 @@ def track_direction(positions: np.ndarray, times: np.ndarray) -> VehicleDirectio
         u = -u
     s = (positions - positions.mean(axis=0)) @ u
     duration = max(float(times[-1] - times[0]), 1e-9)
+    tangent, curve_rms = None, float("inf")
+    curved = False
+    if normal is not None and positions.shape[0] >= 6:
+        c = positions.mean(axis=0)
+        w = np.cross(normal, u)
+        w /= np.linalg.norm(w)
+        sa, lat = (positions - c) @ u, (positions - c) @ w
+        # is it curved? a parabola's curvature term against its standard error
+        coef, cov = np.polyfit(sa, lat, 2, cov="unscaled")
+        resid = np.polyval(coef, sa) - lat
+        sigma2 = float(resid @ resid) / max(positions.shape[0] - 3, 1)
+        curved = bool(abs(coef[0]) > 4.0 * np.sqrt(max(cov[0, 0] * sigma2, 0.0)) and abs(coef[0]) > 1e-4)
+        # the tangent: a circle (algebraic fit, exact for an arc) at its point nearest the sensor, whose
+        # station a track often ends short of (the sensor cannot see right below itself)
+        A = np.column_stack([sa, lat, np.ones_like(sa)])
+        D, E, F = np.linalg.lstsq(A, -(sa**2 + lat**2), rcond=None)[0]
+        centre = np.array([-D / 2, -E / 2])
+        radius = float(np.sqrt(max(centre @ centre - F, 0.0)))
+        foot = np.array([-c @ u, -c @ w]) - centre  # the sensor's foot seen from the centre
+        if radius > 0 and np.linalg.norm(foot) > 0:
+            curve_rms = float(np.sqrt(np.mean((np.hypot(sa - centre[0], lat - centre[1]) - radius) ** 2)))
+            radial = foot / np.linalg.norm(foot)
+            t2 = np.array([-radial[1], radial[0]])
+            t2 = t2 if t2[0] >= 0 else -t2  # along the travel direction u
+            tangent = t2[0] * u + t2[1] * w
+            tangent /= np.linalg.norm(tangent)
     return VehicleDirection(
         direction=u,
         span_m=float(s.max() - s.min()),
         rms_m=float(np.sqrt(np.mean(np.einsum("ij,ij->i", off, off)))),
         speed_mps=float(np.linalg.norm(net) / duration),
+        tangent=tangent,
+        curve_rms_m=curve_rms,
+        curved=curved,
+        bend_sign=float(np.sign(coef[0]) * np.sign(-c @ w)) if normal is not None and positions.shape[0] >= 6
+        else 0.0,
     )
 
 
@@ -162,12 +201,15 @@ class DirectionStats:
         self._w2[gen] += w * w
         self._n[gen] += 1
 
-    def add(self, vd: VehicleDirection, gen: int, normal: np.ndarray) -> tuple[bool, float | None]:
-        """Fold, gate and accumulate one vehicle. Returns (accepted, signed residual in degrees)."""
+    def add(self, vd: VehicleDirection, gen: int, normal: np.ndarray,
+            direction: np.ndarray | None = None) -> tuple[bool, float | None]:
+        """Fold, gate and accumulate one vehicle (its `direction`, by default vd.direction).
+        Returns (accepted, signed residual in degrees)."""
         gen = int(min(max(gen, 0), self.generations))
         ref = self.mean()
         ref = np.array([1.0, 0.0, 0.0]) if ref is None else ref
-        d = vd.direction if vd.direction @ ref >= 0 else -vd.direction
+        d = vd.direction if direction is None else direction
+        d = d if d @ ref >= 0 else -d
         res = self.residual_deg(d, normal)
         accepted = res is None or self.count < self.min_vehicles or abs(res) <= self.gate()
         w = vd.span_m**2

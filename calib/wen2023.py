@@ -52,6 +52,7 @@ class Wen2023:
         self._last_stamp: float | None = None
         self._frame = 0
         self._trajectories: deque = deque(maxlen=5)
+        self._bends: deque = deque(maxlen=15)  # curvature sign of recent tracks (0 = straight)
         self._R = np.eye(3)
         self._has_estimate = False
         self.dropped_total = 0
@@ -120,6 +121,7 @@ class Wen2023:
     def _mount_changed(self, ground_too: bool) -> None:
         self._tracker.clear()
         self._dirs.reset()
+        self._bends.clear()
         if ground_too:
             self._ground.reset()
         if self._background is not None:
@@ -195,16 +197,26 @@ class Wen2023:
 
     def _finish_vehicle(self, trk, events: list[str]) -> None:
         p = self.params
-        vd = track_direction(trk.positions, trk.times)
+        vd = track_direction(trk.positions, trk.times, self._ground.normal)
         if (vd is None or trk.positions.shape[0] < p.min_track_detections or vd.span_m < p.min_track_span_m
                 or vd.speed_mps < p.min_speed_mps):
             return  # too short or stationary
         self._trajectories.append(trk.positions)
-        if vd.rms_m > p.straightness_max_m:
-            return  # not a straight drive (lane change, turn): its direction is not the road's
-        self._dirs.add(vd, trk.gen, self._ground.normal)
+        # the road bends when most recent vehicles agree on a bend of one sign; a single curved track on
+        # a straight road is a lane change, not a bend
+        bend = int(np.sign(vd.bend_sign)) if vd.curved else 0
+        self._bends.append(bend)
+        votes = np.array(self._bends)
+        road_bends = bend != 0 and np.count_nonzero(votes == bend) >= max(3, 0.6 * votes.size)
+        if road_bends and vd.curve_rms_m <= p.straightness_max_m:
+            direction = vd.tangent  # a smooth bend: its tangent at the sensor's station
+        elif vd.rms_m <= p.straightness_max_m:
+            direction = vd.direction  # a straight drive: the paper's direction vector
+        else:
+            return  # neither (a lane change): its direction is not the road's
+        self._dirs.add(vd, trk.gen, self._ground.normal, direction)
         # a run of same-sign residuals beyond bump_dir_deg: the sensor turned about the road normal
-        if self._dirs.count >= p.min_vehicles or not all(e[4] for e in self._dirs.recent):
+        if self._dirs.count >= p.min_vehicles:
             last = list(self._dirs.recent)[-p.bump_window:]
             res = np.array([e[2] if e[2] is not None else 0.0 for e in last])
             for sign in (1.0, -1.0):

@@ -47,3 +47,20 @@ def test_two_way_folding_gate_and_generations():
     np.testing.assert_allclose(ds.mean(), _unit(8.5), atol=1e-9)
     assert ds.mean()[0] > 0  # positive sensor-x component
     assert 0.0 <= ds.spread_deg() < 1e-3
+
+
+def test_on_a_bend_the_tangent_at_the_station_is_found_from_a_track_ending_short_of_it():
+    # a 300 m radius bend; the sensor at the origin, 8 m from the lane at the station (x = 0), sees the
+    # vehicle from 70 m to 20 m before the station only
+    R, t = 300.0, np.arange(26) * 0.1
+    s = -70.0 + 20.0 * t  # arc length from the station
+    phi = s / R
+    pos = np.column_stack([R * np.sin(phi), 8.0 + R * (1 - np.cos(phi)), np.full_like(s, -6.0)])
+    vd = track_direction(pos, t, UP)
+    assert vd.rms_m > 0.1  # a chord does not fit it
+    assert vd.curved and vd.curve_rms_m < 0.01 and vd.bend_sign == -1.0  # bending away from the sensor
+    station_tangent = np.array([1.0, 0.0, 0.0])
+    assert np.degrees(np.arccos(vd.tangent @ station_tangent)) < 0.05
+    assert np.degrees(np.arccos(vd.direction @ station_tangent)) > 5.0  # the chord is off by ~8.6°
+    straight = track_direction(np.column_stack([s, np.full_like(s, 8.0), np.full_like(s, -6.0)]), t, UP)
+    assert not straight.curved
