@@ -202,12 +202,12 @@ class Wen2023:
                 or vd.speed_mps < p.min_speed_mps):
             return  # too short or stationary
         self._trajectories.append(trk.positions)
-        # the road bends when most recent vehicles agree on a bend of one sign; a single curved track on
-        # a straight road is a lane change, not a bend
+        # the road bends when most recent vehicles drive curved paths (an S-bend gives both signs); a
+        # curved track among straight ones is a lane change, not a bend
         bend = int(np.sign(vd.bend_sign)) if vd.curved else 0
         self._bends.append(bend)
         votes = np.array(self._bends)
-        road_bends = bend != 0 and np.count_nonzero(votes == bend) >= max(3, 0.6 * votes.size)
+        road_bends = bend != 0 and np.count_nonzero(votes) >= max(3, 0.6 * votes.size)
         if road_bends and vd.curve_rms_m <= p.straightness_max_m:
             direction = vd.tangent  # a smooth bend: its tangent at the sensor's station
         elif vd.rms_m <= p.straightness_max_m:
@@ -221,7 +221,10 @@ class Wen2023:
             res = np.array([e[2] if e[2] is not None else 0.0 for e in last])
             for sign in (1.0, -1.0):
                 votes = [e for e, r in zip(last, res) if sign * r > p.bump_dir_deg]
-                if len(votes) >= p.bump_votes:
+                vote_res = np.array([e[2] for e in votes])
+                # a turned sensor shifts every vehicle alike; scattered residuals are the road's doing
+                agree = vote_res.size and np.std(vote_res) <= 0.3 * abs(np.mean(vote_res))
+                if len(votes) >= p.bump_votes and agree:
                     events.append(MOUNT_CHANGE)
                     self._mount_changed(ground_too=False)
                     self._dirs.reseed(votes)
