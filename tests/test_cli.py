@@ -52,3 +52,25 @@ def test_scenarios_lists_the_catalogue(capsys):
     out = capsys.readouterr().out
     for name in ("straight", "arc", "s_curve", "grade", "two_way", "bremen_highway"):
         assert name in out
+
+
+def test_view_without_a_recording_is_bad_input(tmp_path, capsys):
+    assert main(["view", str(tmp_path)]) == EXIT_BAD_INPUT
+    assert f"no recording at {tmp_path / 'recording.rrd'}" in capsys.readouterr().err
+
+
+def test_report_without_metrics_is_bad_input(tmp_path, capsys):
+    assert main(["report", str(tmp_path)]) == EXIT_BAD_INPUT
+    assert f"no metrics.csv in {tmp_path}" in capsys.readouterr().err
+
+
+def test_unknown_sensor_lists_the_catalogue(tmp_path, capsys):
+    assert main(["run", str(_scenario(tmp_path, '[sensor]\nmodel = "velodyne-vlp17"\n'))]) == EXIT_BAD_INPUT
+    err = capsys.readouterr().err
+    assert "velodyne-vlp17" in err and "velodyne-vlp16" in err and "ouster-os1-64" in err and err.count("\n") == 1
+
+
+def test_unknown_calibrator_parameter_is_bad_input(tmp_path, capsys):
+    assert main(["run", str(_scenario(tmp_path, '[calibrator]\nname = "wen2023"\nransac_iters = 5\n'))]) == 2
+    err = capsys.readouterr().err
+    assert "calibrator.ransac_iters" in err and "ransac_iterations" in err and err.count("\n") == 1

@@ -118,7 +118,8 @@ def test_bump_changes_truth_at_its_time_and_the_estimate_follows(tmp_path):
     assert result.summary["final"]["err_deg"] == pytest.approx(rows[-1]["err_deg"], abs=1e-6)
 
 
-def test_sigterm_flushes_parsable_metrics_and_incomplete_summary(tmp_path):
+@pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM], ids=["ctrl-c", "sigterm"])
+def test_interrupt_flushes_parsable_metrics_and_incomplete_summary(tmp_path, signum):
     out = tmp_path / "run"
     proc = subprocess.Popen([sys.executable, "-m", "tools.cli", "run", str(catalogue_dir() / "straight.toml"),
                              "--out", str(out), "--duration", "600"],
@@ -129,7 +130,7 @@ def test_sigterm_flushes_parsable_metrics_and_incomplete_summary(tmp_path):
         if metrics.is_file() and metrics.read_text().count("\n") > 21:  # header + 21 rows
             break
         time.sleep(0.2)
-    proc.send_signal(signal.SIGTERM)
+    proc.send_signal(signum)
     assert proc.wait(timeout=60) == 130
     summary = json.loads((out / "summary.json").read_text())
     assert summary["complete"] is False
@@ -137,7 +138,7 @@ def test_sigterm_flushes_parsable_metrics_and_incomplete_summary(tmp_path):
         rows = list(csv.DictReader(f))
     assert len(rows) == summary["frames"] > 20
     entities, _ = read_recording(out / "recording.rrd")
-    assert "/site/vehicles" in entities
+    assert entities["/site/vehicles"]["temporal"] == summary["frames"]
 
 
 def test_cli_run_writes_every_output(tmp_path):
