@@ -90,21 +90,16 @@ class SyntheticRoad:
     def set_mount(self, rpy_deg) -> None:
         roll, pitch, yaw = rpy_deg
         self.R = Rotation.from_euler("ZYX", [yaw, pitch, roll], degrees=True).as_matrix()
+        self._static = None  # (ray directions in the road frame, static ranges), per mount
 
     def frame(self, stamp: float, vehicles: list[Vehicle]) -> dict:
         """One revolution starting at `stamp`: a Scan with points (n, 3) float32 sensor frame, time (n,)
         float32, ring (n,) int32 and the true instance (n,) int32 (-1 static; read only by the oracle)."""
-        d = self.dirs_sensor @ self.R.T  # ray directions, road frame
+        if self._static is None:
+            self._static = self._cast_static()
+        d, r = self._static[0], self._static[1].copy()
         h = self.height_m
-        with np.errstate(divide="ignore", invalid="ignore"):
-            r = np.where(d[:, 2] < 0, -h / d[:, 2], np.inf)
         inst = np.full(r.shape, -1, np.int32)
-        for w in self.walls:
-            with np.errstate(divide="ignore", invalid="ignore"):
-                tw = w.y_m / d[:, 1]
-            x, z = tw * d[:, 0], tw * d[:, 2]
-            hit = (tw > 0) & (z >= -h) & (z <= -h + w.height_m) & (x >= w.x_min_m) & (x <= w.x_max_m)
-            r = np.where(hit & (tw < r), tw, r)
         t_abs = stamp + self.t_rel
         t_mid = stamp + 0.5 / self.rate_hz
         for k, v in enumerate(vehicles):
@@ -134,9 +129,25 @@ class SyntheticRoad:
         return Scan(points=pts, time=self.t_rel[ok].astype(np.float32), stamp=float(stamp),
                     ring=self.ring[ok].astype(np.int32), instance=inst[ok])
 
+    def _cast_static(self) -> tuple[np.ndarray, np.ndarray]:
+        """Road-frame ray directions (rays, 3) and ranges to the road and walls (rays,), inf for none."""
+        d = self.dirs_sensor @ self.R.T
+        h = self.height_m
+        with np.errstate(divide="ignore", invalid="ignore"):
+            r = np.where(d[:, 2] < 0, -h / d[:, 2], np.inf)
+        for w in self.walls:
+            with np.errstate(divide="ignore", invalid="ignore"):
+                tw = w.y_m / d[:, 1]
+            x, z = tw * d[:, 0], tw * d[:, 2]
+            hit = (tw > 0) & (z >= -h) & (z <= -h + w.height_m) & (x >= w.x_min_m) & (x <= w.x_max_m)
+            r = np.where(hit & (tw < r), tw, r)
+        return d, r
+
     def _columns_of(self, v: Vehicle, t_mid: float) -> np.ndarray | None:
         """Ray indices whose column can see vehicle v during this revolution (its footprint ± motion)."""
         cx, cy = v.centre(np.array([t_mid]))
+        if abs(cx[0]) > self.max_range_m + 20.0:
+            return None
         reach = abs(v.speed_mps) / self.rate_hz + v.length_m
         xs = cx[0] + np.array([-1, 1]) * (reach / 2 + v.length_m / 2)
         ys = cy[0] + np.array([-1, 1]) * (v.width_m / 2 + 0.5) + np.array([-v.lane_change_dy_m, v.lane_change_dy_m]) * (v.lane_change_at_s is not None)

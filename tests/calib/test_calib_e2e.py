@@ -24,7 +24,7 @@ def test_zero_noise_recovers_angles_within_0p02_deg(rpy):
 
 
 def test_noise_3cm_30_vehicles_within_0p1_deg_and_error_shrinks():
-    r = run_stream((4.0, 10.0, 6.0), n_vehicles=30, noise_m=0.03, seed=3)
+    r = run_stream((4.0, 10.0, 6.0), n_vehicles=30, noise_m=0.03, seed=3, headway_s=0.5)
     assert r.final.ready and r.final.vehicles_fitted >= 30
     errs = np.array([err_deg(e.R, R) for e, R in zip(r.estimates, r.R_true)])
     ready = np.array([e.ready for e in r.estimates])
@@ -85,8 +85,8 @@ def test_bump_reconverges_within_0p1_deg_inside_20_vehicles(bump):
     rng = np.random.default_rng(21)
     from calib_synth import traffic
 
-    vehicles, t_end = traffic(45, rng, headway_s=0.7)
-    t_bump = 0.7 * 20 + 6.0  # after ~20 vehicles
+    vehicles, t_end = traffic(42, rng, headway_s=0.6)
+    t_bump = 0.6 * 18 + 6.0  # after ~18 vehicles
     r = run_stream(tuple(rpy0), vehicles=vehicles, duration_s=t_end, bump_at_s=t_bump, bump_rpy_deg=rpy1,
                    noise_m=0.03, seed=4)
     before = [i for i, s in enumerate(r.stamps) if s < t_bump]
