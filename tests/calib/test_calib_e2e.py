@@ -122,3 +122,18 @@ def test_oracle_mode_is_labelled_and_recovers():
     r = run_stream((4.0, 10.0, 6.0), n_vehicles=8, calibrator="wen2023-oracle")
     assert r.final.oracle and "oracle" in r.final.name
     assert r.final.ready and r.final_err_deg() < 0.05
+
+
+def test_diagnostics_carry_what_a_recorder_draws():
+    r = run_stream((4.0, 10.0, 6.0), n_vehicles=6, max_diag_points=2000)
+    seen_tracks = max(e.diagnostics.track_ids.size for e in r.estimates)
+    d = r.final.diagnostics
+    assert seen_tracks >= 2
+    assert 0 < d.ground_inliers.shape[0] <= 2000 and d.ground_inliers.dtype == np.float32
+    assert d.trajectories and all(t.ndim == 2 and t.shape[1] == 3 for t in d.trajectories)
+    assert d.directions.shape[1] == 3 and np.allclose(np.linalg.norm(d.directions, axis=1), 1.0)
+    assert d.background_ready and d.n_points > 0
+    # the ground inliers lie on the true road plane z_road = -6
+    heights = d.ground_inliers.astype(np.float64) @ r.R_true[-1][2]
+    assert np.all(np.abs(heights + 6.0) < 0.05)
+    assert any(e.diagnostics.foreground.shape[0] > 0 for e in r.estimates)
