@@ -6,7 +6,8 @@ The frames come from a small analytic range-image model (`SyntheticRoad`: a tilt
 optional walls, box vehicles moving along the road, per-firing time, range noise) until the simulator's
 ray caster replaces it; the calibrator's tests build their scans with it too.
 
-    python -m tools.bench_calib [--frames N] [--json]
+    python -m tools.bench_calib [--frames N] [--json] [--case NAME]
+    ROADCAL_PROFILE=1 python -m tools.bench_calib   # also print a cProfile of update (not timed)
 """
 
 from __future__ import annotations
@@ -120,7 +121,8 @@ class SyntheticRoad:
             r[idx] = tn[hit]
             inst[idx] = k
         if self.noise:
-            r = r + self.rng.normal(0.0, self.noise, r.shape)
+            hit = np.isfinite(r)
+            r[hit] += self.rng.normal(0.0, self.noise, int(np.count_nonzero(hit)))
         ok = np.isfinite(r) & (r < self.max_range_m) & (r > 0)
         if self.keep_misses:
             r = np.where(ok, r, 0.0)

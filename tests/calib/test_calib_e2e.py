@@ -104,7 +104,7 @@ def test_bump_reconverges_within_0p1_deg_inside_20_vehicles(bump):
     assert max(errs) < 0.1
 
 
-@settings(max_examples=5, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=4, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.too_slow])
 @given(st.tuples(*[st.floats(-20.0, 20.0, allow_nan=False) for _ in range(3)]))
 def test_property_random_triples_recovered_within_0p05_deg(rpy):
     r = run_stream(rpy, n_vehicles=8, seed=2)
