@@ -14,6 +14,7 @@ import math
 import signal
 import sys
 import time
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -127,9 +128,68 @@ def run_scenario(scenario: Scenario, out_dir: Path | None = None, *, progress: b
         signal.signal(signal.SIGTERM, previous_sigterm)
 
 
+@dataclass
+class _Frame:
+    """One frame between its scan and its scoring: the calibrator may still be working on it."""
+
+    index: int
+    t_run_s: float
+    R_true: np.ndarray
+    true_rpy: tuple[float, float, float]
+    scan: Any  # sim.lidar.LidarFrame
+    vehicles: Any  # VehicleStates at the frame's end
+    estimate: Future  # of (calib Estimate, seconds the update took)
+
+
+class _Scoring:
+    """Score and record finished frames: metrics rows, positioning, the recording, exported frames."""
+
+    def __init__(self, scenario: Scenario, out: Path, world: World, recorder, progress: Progress) -> None:
+        self.scenario, self.out, self.world, self.recorder, self.bar = scenario, out, world, recorder, progress
+        self.metrics = MetricsWriter(out / "metrics.csv")
+        self.positioning = PositioningScore()
+        self.rows: list[dict] = []
+        self.max_in_view = 0
+        self.calibrate_s = 0.0
+
+    def finish(self, f: _Frame, clock: StageClock) -> None:
+        from sim.pcd import write_pcd
+
+        est, update_s = f.estimate.result()
+        self.calibrate_s += update_s
+        clock.lap("wait for calibrator")
+        # score: against this frame's truth
+        row = frame_row(f.index, f.t_run_s, est, f.R_true, f.true_rpy)
+        self.metrics.write(row)
+        self.rows.append(row)
+        instance = f.scan.instance
+        self.max_in_view = max(self.max_in_view, len(np.unique(instance[instance >= 0])))
+        if est.ready:
+            self.positioning.add(f.scan.points_sensor, instance, f.R_true, np.asarray(est.R))
+        clock.lap("score")
+        # record
+        rec = self.recorder
+        rec.frame(f.index, f.t_run_s)
+        rec.vehicles(f.vehicles, self.world.site.sensor_origin_world)
+        rec.truth(f.R_true, f.true_rpy)
+        rec.scan(f.scan.points_sensor, f.scan.label, f.scan.intensity)
+        rec.estimate(est, f.scan.points_sensor)
+        if row["err_deg"] is not None:
+            rec.error(row["err_deg"])
+        if self.scenario.output.export_frames:
+            write_pcd(self.out / "frames" / f"{f.index:06d}.pcd", f.scan)
+        clock.lap("record")
+        self.bar.update(f.index + 1, f"vehicles fitted {row['vehicles_fitted']}"
+                        + (f"  err {row['err_deg']:.3f} deg" if row["err_deg"] is not None else ""))
+
+
+def _timed_update(calibrator, scan) -> tuple[Any, float]:
+    t0 = time.perf_counter()
+    return calibrator.update(scan), time.perf_counter() - t0
+
+
 def _run(scenario: Scenario, out_dir: Path | None, progress: bool) -> RunResult:
     from calib import Scan, make_calibrator
-    from sim.pcd import write_pcd
     from sim.traffic import TrafficSim
 
     t_build = time.perf_counter()
@@ -149,13 +209,13 @@ def _run(scenario: Scenario, out_dir: Path | None, progress: bool) -> RunResult:
 
     frame_period_s = 1.0 / scenario.sensor.rate_hz
     n_frames = math.floor(scenario.duration_s * scenario.sensor.rate_hz + 1e-9)
-    metrics = MetricsWriter(out / "metrics.csv")
-    positioning = PositioningScore()
-    rows: list[dict] = []
-    max_in_view = 0
-    bar = Progress(n_frames, progress)
+    scoring = _Scoring(scenario, out, world, recorder, Progress(n_frames, progress))
     interrupted = False
     clock = StageClock()
+    # The calibrator runs on its own thread, one frame behind: frame k is calibrated while SUMO steps and
+    # the LiDAR scans frame k+1 (both release the GIL in numpy and Embree). Updates stay in frame order.
+    pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="calibrator")
+    pending: _Frame | None = None
     try:
         with TrafficSim(scenario, world.network, seed=scenario.seed) as traffic:
             t_start_s = traffic.time_s
@@ -169,50 +229,36 @@ def _run(scenario: Scenario, out_dir: Path | None, progress: bool) -> RunResult:
                 clock.lap("simulate")
                 # scan: the mis-mount of this frame, vehicles placed at each firing time
                 R_true = world.mount.R_road_sensor(t_run_s)
-                true_rpy = world.mount.rpy_deg(t_run_s)
                 scan = world.lidar.scan(stamp_s, R_true, before, after)
                 clock.lap("scan")
                 # calibrate: the calibrator sees the scan only (the oracle mode also gets instance labels)
-                est = calibrator.update(Scan(points=scan.points_sensor, time=scan.time_s, stamp=t_run_s,
-                                             ring=scan.ring, instance=scan.instance if oracle else None))
-                clock.lap("calibrate")
-                # score: against this frame's truth
-                row = frame_row(frame, t_run_s, est, R_true, true_rpy)
-                metrics.write(row)
-                rows.append(row)
-                max_in_view = max(max_in_view, len(np.unique(scan.instance[scan.instance >= 0])))
-                if est.ready:
-                    positioning.add(scan.points_sensor, scan.instance, R_true, np.asarray(est.R))
-                clock.lap("score")
-                # record
-                recorder.frame(frame, t_run_s)
-                recorder.vehicles(after, world.site.sensor_origin_world)
-                recorder.truth(R_true, true_rpy)
-                recorder.scan(scan.points_sensor, scan.label, scan.intensity)
-                recorder.estimate(est, scan.points_sensor)
-                if row["err_deg"] is not None:
-                    recorder.error(row["err_deg"])
-                if scenario.output.export_frames:
-                    write_pcd(out / "frames" / f"{frame:06d}.pcd", scan)
-                clock.lap("record")
-                bar.update(frame + 1, f"vehicles fitted {row['vehicles_fitted']}"
-                           + (f"  err {row['err_deg']:.3f} deg" if row["err_deg"] is not None else ""))
+                future = pool.submit(_timed_update, calibrator, Scan(
+                    points=scan.points_sensor, time=scan.time_s, stamp=t_run_s, ring=scan.ring,
+                    instance=scan.instance if oracle else None))
+                # score and record the previous frame while this one is calibrated
+                if pending is not None:
+                    scoring.finish(pending, clock)
+                pending = _Frame(frame, t_run_s, R_true, world.mount.rpy_deg(t_run_s), scan, after, future)
+            if pending is not None:
+                scoring.finish(pending, clock)
     except KeyboardInterrupt:
-        interrupted = True
+        interrupted = True  # the frame still being calibrated is not scored
     finally:
-        bar.close()
-        metrics.close()
+        pool.shutdown(wait=True, cancel_futures=True)
+        scoring.bar.close()
+        scoring.metrics.close()
         recorder.close()
         world.lidar.close()
-        summary = _summary(scenario, rows, positioning, clock, build_s, complete=not interrupted, oracle=oracle,
-                           max_in_view=max_in_view)
+        summary = _summary(scenario, scoring, clock, build_s, complete=not interrupted, oracle=oracle)
         (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n", encoding="utf-8")
-    return RunResult(out_dir=out, frames=len(rows), interrupted=interrupted, summary=summary)
+    return RunResult(out_dir=out, frames=len(scoring.rows), interrupted=interrupted, summary=summary)
 
 
-def _summary(scenario: Scenario, rows: list[dict], positioning: PositioningScore, clock: StageClock,
-             build_s: float, *, complete: bool, oracle: bool, max_in_view: int) -> dict:
-    """summary.json (DESIGN.md); wall_s and realtime_factor are the frame loop's (the world build apart)."""
+def _summary(scenario: Scenario, scoring: _Scoring, clock: StageClock, build_s: float, *, complete: bool,
+             oracle: bool) -> dict:
+    """summary.json (DESIGN.md); wall_s and realtime_factor are the frame loop's (the world build apart).
+    stage_wall_s: main-thread time per stage, plus `calibrate`, the calibrator thread's (overlapped) time."""
+    rows, positioning = scoring.rows, scoring.positioning
     sim_duration_s = len(rows) / scenario.sensor.rate_hz
     wall_s = sum(clock.seconds.values())
     last = rows[-1] if rows else None
@@ -230,9 +276,10 @@ def _summary(scenario: Scenario, rows: list[dict], positioning: PositioningScore
         "wall_s": round(wall_s, 3),
         "realtime_factor": round(sim_duration_s / wall_s, 3) if wall_s > 0 else None,
         "build_s": round(build_s, 3),
-        "stage_wall_s": {stage: round(s, 3) for stage, s in clock.seconds.items()},
+        "stage_wall_s": {**{stage: round(s, 3) for stage, s in clock.seconds.items()},
+                         "calibrate": round(scoring.calibrate_s, 3)},
         "vehicles_fitted": last["vehicles_fitted"] if last else 0,
-        "max_vehicles_in_view": max_in_view,
+        "max_vehicles_in_view": scoring.max_in_view,
         "complete": complete,
         "final": final,
         "converged_after_vehicles": converged_after_vehicles(rows),
