@@ -41,7 +41,7 @@ def test_bad_override_from_the_command_line(tmp_path, capsys):
 
 def test_console_script_exit_code_and_no_traceback(tmp_path):
     proc = subprocess.run([sys.executable, "-m", "tools.cli", "run", str(_scenario(tmp_path, "bogus = 1\n"))],
-                          capture_output=True, text=True, timeout=60)
+                          capture_output=True, text=True, timeout=60, check=False)
     assert proc.returncode == EXIT_BAD_INPUT
     assert "Traceback" not in proc.stderr and proc.stderr.count("\n") == 1
     assert "unknown key 'bogus'" in proc.stderr
@@ -74,3 +74,17 @@ def test_unknown_calibrator_parameter_is_bad_input(tmp_path, capsys):
     assert main(["run", str(_scenario(tmp_path, '[calibrator]\nname = "wen2023"\nransac_iters = 5\n'))]) == 2
     err = capsys.readouterr().err
     assert "calibrator.ransac_iters" in err and "ransac_iterations" in err and err.count("\n") == 1
+
+
+def test_sweep_runs_each_scenario_and_writes_the_table(tmp_path, capsys):
+    assert main(["sweep", "straight", "grade", "--duration", "4", "--out", str(tmp_path)]) == 0
+    table = (tmp_path / "sweep.md").read_text().splitlines()
+    assert table[0].startswith("| scenario | vehicles fitted |") and len(table) == 4
+    assert table[2].startswith("| straight |") and table[3].startswith("| grade |")
+    for name in ("straight", "grade"):
+        assert (tmp_path / name / "metrics.csv").read_text().count("\n") == 1 + 40
+
+
+def test_sweep_validates_every_scenario_before_running(tmp_path, capsys):
+    assert main(["sweep", "straight", str(tmp_path / "missing.toml"), "--out", str(tmp_path / "o")]) == 2
+    assert not (tmp_path / "o").exists()

@@ -39,6 +39,11 @@ def _parser() -> argparse.ArgumentParser:
     run.add_argument("--no-rrd", action="store_true", help="do not write recording.rrd")
     run.add_argument("--export-frames", action="store_true", help="write frames/NNNNNN.pcd")
     run.add_argument("--quiet", action="store_true", help="no progress bar")
+    sw = sub.add_parser("sweep", help="run several scenarios (default: the catalogue) and print one scored table")
+    sw.add_argument("scenarios", nargs="*", help="scenario files or catalogue names")
+    sw.add_argument("--out", type=Path, default=Path("runs/sweep"), help="folder of the runs (default runs/sweep)")
+    sw.add_argument("--duration", type=float, help="override every duration_s")
+    sw.add_argument("--seed", type=int, help="override every seed")
     sub.add_parser("scenarios", help="list the scenario catalogue")
     sub.add_parser("sensors", help="list the sensor catalogue")
     rep = sub.add_parser("report", help="write convergence.png and print the table of a run")
@@ -72,6 +77,15 @@ def _cmd_run(args: argparse.Namespace) -> int:
     result = run_scenario(scenario, out_dir=args.out, progress=not args.quiet)
     print(run_summary(result.summary, result.out_dir))
     return EXIT_INTERRUPTED if result.interrupted else EXIT_OK
+
+
+def _cmd_sweep(args: argparse.Namespace) -> int:
+    from tools.sweep import sweep
+
+    paths = [find_scenario(s) for s in args.scenarios] or sorted(catalogue_dir().glob("*.toml"))
+    sweep(paths, args.out, duration_s=args.duration, seed=args.seed)
+    print(f"table written to {args.out / 'sweep.md'}")
+    return EXIT_OK
 
 
 def _cmd_scenarios(_: argparse.Namespace) -> int:
@@ -119,7 +133,7 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     return module.main(args.rest)
 
 
-COMMANDS = {"run": _cmd_run, "scenarios": _cmd_scenarios, "sensors": _cmd_sensors, "report": _cmd_report,
+COMMANDS = {"run": _cmd_run, "sweep": _cmd_sweep, "scenarios": _cmd_scenarios, "sensors": _cmd_sensors, "report": _cmd_report,
             "view": _cmd_view, "bench": _cmd_bench}
 
 
