@@ -20,6 +20,8 @@ def _scenario(tmp_path, body: str):
     ("[mount]\nyaw_deg = -91\n", "mount.yaw_deg = -91 is not allowed; expected (-90, 90]"),
     ("[sensor]\nrate_hz = -1\n", "sensor.rate_hz = -1 is not allowed; expected (0, 100]"),
     ("[sensor]\nrange_noise_m = -0.01\n", "sensor.range_noise_m = -0.01 is not allowed; expected [0, 1]"),
+    ("[sensor]\nmodel = \"ouster-os1-64\"\ncolumns = 1000\n", "sensor.columns = 1000"),
+    ("[sensor]\nmodel = \"ouster-os1-64\"\nrate_hz = 5.0\n", "sensor.rate_hz = 5"),
 ])
 def test_bad_scenario_exits_2_with_one_line(tmp_path, capsys, body, expected):
     out_dir = tmp_path / "out"
