@@ -193,7 +193,8 @@ def _run(scenario: Scenario, out_dir: Path | None, progress: bool) -> RunResult:
     from sim.traffic import TrafficSim
 
     t_build = time.perf_counter()
-    calibrator = make_calibrator(scenario.calibrator.name, **scenario.calibrator.params)
+    # the one seed reaches the calibrator too (its RANSAC draws), unless the scenario sets calibrator.seed
+    calibrator = make_calibrator(scenario.calibrator.name, **{"seed": scenario.seed, **scenario.calibrator.params})
     oracle = calibrator.oracle  # the oracle (ablation) mode alone is handed the true instance labels
     world = build_world(scenario, seeds(scenario.seed))
     out = run_dir(scenario, out_dir)
