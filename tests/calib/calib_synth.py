@@ -37,7 +37,7 @@ class StreamResult:
 def run_stream(rpy_deg=(4.0, 10.0, 6.0), n_vehicles=8, noise_m=0.0, seed=1, headway_s=0.7,
                two_way=False, walls=(), vehicles: list[Vehicle] | None = None, duration_s=None,
                bump_at_s=None, bump_rpy_deg=None, calibrator="wen2023", beams=BEAMS, columns=COLUMNS,
-               use_ring=True, **params) -> StreamResult:
+               use_ring=True, on_frame=None, **params) -> StreamResult:
     rng = np.random.default_rng(seed)
     road = SyntheticRoad(rpy_deg, beams=beams, columns=columns, range_noise_m=noise_m, walls=walls, rng=rng)
     if vehicles is None:
@@ -59,9 +59,28 @@ def run_stream(rpy_deg=(4.0, 10.0, 6.0), n_vehicles=8, noise_m=0.0, seed=1, head
             scan = type(scan)(points=scan.points, time=scan.time, stamp=scan.stamp, ring=None,
                               instance=scan.instance)
         ests.append(cal.update(scan))
+        if on_frame is not None:
+            on_frame(k, cal, ests[-1])
         truth.append(road.R.copy())
         stamps.append(stamp)
     return StreamResult(ests, truth, np.array(stamps), cal)
 
 
-__all__ = ["BEAMS", "COLUMNS", "StreamResult", "Vehicle", "Wall", "err_deg", "run_stream", "traffic"]
+def state_bytes(obj, seen=None) -> int:
+    """Bytes of the numpy arrays reachable from a calibrator's attributes (containers followed)."""
+    seen = set() if seen is None else seen
+    if id(obj) in seen:
+        return 0
+    seen.add(id(obj))
+    if isinstance(obj, np.ndarray):
+        return obj.nbytes
+    if isinstance(obj, dict):
+        return sum(state_bytes(v, seen) for v in obj.values())
+    if isinstance(obj, (list, tuple, set)) or type(obj).__name__ == "deque":
+        return sum(state_bytes(v, seen) for v in obj)
+    if hasattr(obj, "__dict__") and type(obj).__module__.startswith("calib"):
+        return state_bytes(vars(obj), seen)
+    return 0
+
+
+__all__ = ["BEAMS", "COLUMNS", "StreamResult", "Vehicle", "Wall", "err_deg", "run_stream", "state_bytes", "traffic"]

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from calib_synth import Vehicle, Wall, err_deg, run_stream
+from calib_synth import Vehicle, Wall, err_deg, run_stream, state_bytes
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
@@ -24,7 +24,13 @@ def test_zero_noise_recovers_angles_within_0p02_deg(rpy):
 
 
 def test_noise_3cm_30_vehicles_within_0p1_deg_and_error_shrinks():
-    r = run_stream((4.0, 10.0, 6.0), n_vehicles=30, noise_m=0.03, seed=3, headway_s=0.5)
+    sizes = []
+
+    def sample_state(k, cal, est):
+        if k in (60, 130, 200):
+            sizes.append((est.vehicles_fitted, state_bytes(cal)))
+
+    r = run_stream((4.0, 10.0, 6.0), n_vehicles=30, noise_m=0.03, seed=3, headway_s=0.5, on_frame=sample_state)
     assert r.final.ready and r.final.vehicles_fitted >= 30
     errs = np.array([err_deg(e.R, R) for e, R in zip(r.estimates, r.R_true)])
     ready = np.array([e.ready for e in r.estimates])
@@ -39,6 +45,13 @@ def test_noise_3cm_30_vehicles_within_0p1_deg_and_error_shrinks():
     # and the reported uncertainty shrinks with them
     unc = np.array([e.uncertainty_deg for e in r.estimates])
     assert unc[ready & (fitted >= fitted.max() - 5)].mean() < unc[ready & (fitted <= 6)].mean()
+    # bounded online state: vehicles keep being fitted while the state stays the same size
+    (n0, b0), (n1, b1), (n2, b2) = sizes
+    assert n0 < n1 < n2
+    assert max(b0, b1, b2) < 1.3 * min(b0, b1, b2)
+    cal = r.cal
+    assert len(cal._dirs.recent) <= cal._dirs.keep_last and len(cal._trajectories) <= 5
+    assert all(len(t.zs) <= cal.params.max_track_steps for t in cal._tracker.tracks)
 
 
 def test_two_way_traffic_gives_the_same_x_as_one_way():
