@@ -48,7 +48,8 @@ class Wen2023Params:
     x_in_plane: bool = _p(True)  # project X onto the road plane (False: the paper's literal Z = X × Y)
     # ground
     ransac_iterations: int = _p(100, 1, 100000)  # K
-    ransac_threshold_m: float = _p(0.1, 0.001, 10.0)  # [m] inlier distance
+    ransac_threshold_m: float = _p(0.05, 0.001, 10.0)  # [m] inlier distance (tight: a kerb or shoulder 8 cm
+    # below the road, within 0.1 m, tilted the plane by ~0.015 deg)
     ransac_points: int = _p(4000, 10, 10000000)  # background subsample per fit
     ground_every_n_frames: int = _p(5, 1, 100000)
     ground_max_range_m: float = _p(60.0, 1.0, 2000.0)  # [m] ground fit uses nearer background points
