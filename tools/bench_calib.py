@@ -2,9 +2,11 @@
 (262,144 rays, ~40 moving vehicles), one core, against a plain numpy pass over the same points in the
 same run (one range-image comparison: range, azimuth, column, compare with a background image).
 
-The frames come from a small analytic range-image model (`SyntheticRoad`: a tilted ground plane,
-optional walls, box vehicles moving along the road, per-firing time, range noise) until the simulator's
-ray caster replaces it; the calibrator's tests build their scans with it too.
+The headline frames are the simulator's (`sim-…` cases: the loop bench's busy scenario — OS1-128 2048×10
+over a 3+3-lane two-way road at 4000 veh/h per direction, real SUMO traffic, the Embree scan with noise),
+generated before the timing. The other cases come from a small analytic range-image model
+(`SyntheticRoad`: a tilted ground plane, optional walls, box vehicles moving along the road, per-firing
+time, range noise) that the calibrator's tests build their scans with too.
 
     python -m tools.bench_calib [--frames N] [--json] [--case NAME]
     ROADCAL_PROFILE=1 python -m tools.bench_calib   # also print a cProfile of update (not timed)
@@ -188,11 +190,12 @@ def traffic(n: int, rng: np.random.Generator, lanes_y_m=(4.0, 7.5, 11.0), speed_
 
 # -- the benchmark ---------------------------------------------------------------------------------------
 CASES = {
-    # name: (beams, columns, vehicles in the stream, headway s)
+    # name: (beams, columns, vehicles in the stream, headway s); None: frames from the simulator
+    "sim-os1-128-2048x10-40veh": None,
     "os1-128-2048x10-40veh": (128, 2048, 300, 0.2),
     "os1-64-1024x10-20veh": (64, 1024, 150, 0.4),
 }
-HEADLINE = "os1-128-2048x10-40veh"
+HEADLINE = "sim-os1-128-2048x10-40veh"
 _MARGIN_M = 0.3
 
 
@@ -206,17 +209,41 @@ def baseline_pass(points: np.ndarray, ring: np.ndarray, background: np.ndarray) 
     return r < background[ring, col] - _MARGIN_M
 
 
+def simulated_scans(n: int) -> tuple[list[Scan], int, int]:
+    """n consecutive frames of the loop bench's busy OS1-128 scenario, as the loop hands them to a
+    calibrator (instance kept for counting vehicles only). Returns (scans, beams, columns)."""
+    from sim.run import build_world, seeds
+    from sim.traffic import TrafficSim
+    from tools.bench_loop import busy_scenario
+
+    scenario = busy_scenario(duration_s=n / 10.0)
+    world = build_world(scenario, seeds(scenario.seed))
+    scans = []
+    with TrafficSim(scenario, world.network, seed=scenario.seed) as traffic_sim:
+        after = traffic_sim.states()
+        for k in range(n):
+            before, after = after, traffic_sim.step()
+            f = world.lidar.scan(before.time_s, world.mount.R_road_sensor(0.1 * k), before, after)
+            scans.append(Scan(points=f.points_sensor, time=f.time_s, stamp=0.1 * k, ring=f.ring,
+                              instance=f.instance))
+    world.lidar.close()
+    return scans, world.lidar.beams, scenario.sensor.columns
+
+
 def run_case(name: str, frames: int, seed: int = 7) -> dict:
     from calib import make_calibrator
 
-    beams, columns, n_veh, headway = CASES[name]
-    rng = np.random.default_rng(seed)
-    road = SyntheticRoad((1.5, 4.0, 8.0), beams=beams, columns=columns, range_noise_m=0.03,
-                         walls=(Wall(-4.0, 2.0),), rng=rng, keep_misses=True)
-    vehicles, _ = traffic(n_veh, rng, two_way_lanes_y_m=(16.0, 19.5), headway_s=headway, t0_s=-8.0)
     cal = make_calibrator("wen2023")
     warm = cal.params.background_frames + 2
-    scans = [road.frame(0.1 * k, vehicles) for k in range(warm + frames)]
+    if CASES[name] is None:
+        scans, beams, columns = simulated_scans(warm + frames)
+    else:
+        beams, columns, n_veh, headway = CASES[name]
+        rng = np.random.default_rng(seed)
+        road = SyntheticRoad((1.5, 4.0, 8.0), beams=beams, columns=columns, range_noise_m=0.03,
+                             walls=(Wall(-4.0, 2.0),), rng=rng, keep_misses=True)
+        vehicles, _ = traffic(n_veh, rng, two_way_lanes_y_m=(16.0, 19.5), headway_s=headway, t0_s=-8.0)
+        scans = [road.frame(0.1 * k, vehicles) for k in range(warm + frames)]
     for scan in scans[:warm]:  # learning the background is not the steady state
         cal.update(scan)
     t0 = time.perf_counter()

@@ -29,16 +29,26 @@ import numpy as np
 HEADLINE = "os1-128 2048x10, ~40 vehicles, recording off"
 
 
-def _scenarios(duration_s: float):
+def default_scenario(duration_s: float):
     from sim.config import load_scenario, with_overrides
     from tools.cli import catalogue_dir
 
-    default = load_scenario(catalogue_dir() / "straight.toml")
-    busy = with_overrides(default, **{"name": "straight-os1-128-busy", "sensor.model": "ouster-os1-128",
-                                      "sensor.columns": 2048, "road.bidirectional": True,
-                                      "traffic.flow_veh_h": 4000.0})
-    return [("default scenario (os1-64 1024x10)", with_overrides(default, duration_s=duration_s)),
-            ("os1-128 2048x10, ~40 vehicles", with_overrides(busy, duration_s=duration_s))]
+    return with_overrides(load_scenario(catalogue_dir() / "straight.toml"), duration_s=duration_s)
+
+
+def busy_scenario(duration_s: float):
+    """The default scenario with an OS1-128 at 2048×10 over a 4+4-lane two-way road at 6000 veh/h per
+    direction and 20 m/s: ~40 vehicles within the sensor's 120 m (the headline case of every bench)."""
+    from sim.config import with_overrides
+
+    return with_overrides(default_scenario(duration_s), **{
+        "name": "straight-os1-128-busy", "sensor.model": "ouster-os1-128", "sensor.columns": 2048,
+        "road.lanes": 4, "road.bidirectional": True, "road.speed_limit_mps": 20.0, "traffic.flow_veh_h": 6000.0})
+
+
+def _scenarios(duration_s: float):
+    return [("default scenario (os1-64 1024x10)", default_scenario(duration_s)),
+            ("os1-128 2048x10, ~40 vehicles", busy_scenario(duration_s))]
 
 
 def _raw_sumo_s(scenario, world) -> float:
