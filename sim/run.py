@@ -163,7 +163,7 @@ class _Scoring:
         self.metrics.write(row)
         self.rows.append(row)
         instance = f.scan.instance
-        self.max_in_view = max(self.max_in_view, len(np.unique(instance[instance >= 0])))
+        self.max_in_view = max(self.max_in_view, int(np.count_nonzero(np.bincount(instance[instance >= 0]))))
         if est.ready:
             self.positioning.add(f.scan.points_sensor, instance, f.R_true, np.asarray(est.R))
         clock.lap("score")

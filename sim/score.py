@@ -88,19 +88,17 @@ class PositioningScore:
         keep = instance >= 0
         if not keep.any():
             return
-        inst, counts = np.unique(instance[keep], return_inverse=False, return_counts=True)
-        inst = inst[counts >= MIN_POINTS_PER_VEHICLE]
-        if len(inst) == 0:
+        inst, pts = instance[keep], points_sensor[keep].astype(np.float64)
+        counts = np.bincount(inst)
+        sums = np.stack([np.bincount(inst, weights=pts[:, k], minlength=len(counts)) for k in range(3)], axis=1)
+        seen = counts >= MIN_POINTS_PER_VEHICLE
+        if not seen.any():
             return
-        index = np.searchsorted(inst, instance[keep])
-        valid = (index < len(inst)) & (inst[np.minimum(index, len(inst) - 1)] == instance[keep])
-        sums = np.zeros((len(inst), 3))
-        np.add.at(sums, index[valid], points_sensor[keep][valid].astype(np.float64))
-        centroids = sums / np.bincount(index[valid], minlength=len(inst))[:, None]
+        centroids = sums[seen] / counts[seen, None]
         truth = centroids @ R_true.T
         self.sq["calibrated"] += ((centroids @ R_est.T - truth) ** 2).sum(axis=0)
         self.sq["uncalibrated"] += ((centroids - truth) ** 2).sum(axis=0)
-        self.n += len(inst)
+        self.n += int(seen.sum())
 
     def summary(self) -> dict:
         if self.n == 0:
