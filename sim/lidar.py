@@ -383,7 +383,7 @@ class Lidar:
         R_vw = np.swapaxes(R_world_vehicle(heading, slope), 1, 2)  # (P, 3, 3) world → vehicle
         M = ((R_vw @ R_local_sensor) * inv_s[:, :, None]).astype(np.float32).reshape(-1, 9)  # sensor → tpl
         o_p = ((R_vw @ -centre_l[:, :, None])[:, :, 0] * inv_s).astype(np.float32)  # (P, 3)
-        Mr, d_s = M.take(pair, axis=0), self.dirs_sensor32[ray]
+        Mr, d_s = M.take(pair, axis=0), self.dirs_sensor32.take(ray, axis=0)
         d_t = np.empty((len(ray), 3), np.float32)
         for i in range(3):
             d_t[:, i] = Mr[:, 3 * i] * d_s[:, 0] + Mr[:, 3 * i + 1] * d_s[:, 1] + Mr[:, 3 * i + 2] * d_s[:, 2]
@@ -445,7 +445,7 @@ class Lidar:
             az = self.az_rad[idx] + sigma * rng.standard_normal(len(idx)) / np.cos(self.el_rad[idx])
             dirs = _unit(az, el).astype(np.float32)
         else:
-            dirs = self.dirs_sensor32[idx]
+            dirs = self.dirs_sensor32.take(idx, axis=0)  # take: ~4x faster than row indexing
         keep = rng.random(len(idx), dtype=np.float32) >= cfg.dropout if cfg.dropout > 0 else None
         fall = (INTENSITY_REF_RANGE_M / np.maximum(r_true, INTENSITY_REF_RANGE_M)) ** 2
         intensity = np.clip(REFLECTIVITY[label] * cos_all[idx] * fall, 0.0, 1.0).astype(np.float32)
