@@ -149,3 +149,10 @@ def test_cli_run_writes_every_output(tmp_path):
     pcds = sorted((out / "frames").glob("*.pcd"))
     assert len(pcds) == 30 and pcds[0].name == "000000.pcd"
     assert load_scenario(out / "scenario.toml").mount == load_scenario(catalogue_dir() / "straight.toml").mount
+
+
+def test_oracle_mode_is_labelled_in_the_outputs(tmp_path):
+    scenario = _short("straight", duration_s=15.0, **{"output.rrd": False, "calibrator.name": "wen2023-oracle"})
+    result = run_scenario(scenario, tmp_path, progress=False)
+    assert result.summary["calibrator"] == "wen2023-oracle (ORACLE: true detections given)"
+    assert result.summary["final"]["err_deg"] < 0.1  # true detections, same downstream method
