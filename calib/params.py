@@ -3,6 +3,7 @@ validation of user overrides (unknown key, wrong type or out-of-range value → 
 
 from __future__ import annotations
 
+import difflib
 import math
 from dataclasses import dataclass, field, fields, replace
 from typing import Any
@@ -67,9 +68,9 @@ class Wen2023Params:
         spec = {f.name: f for f in fields(cls)}
         for key, value in overrides.items():
             if key not in spec:
-                raise CalibConfigError(
-                    f"calibrator.{key}: unknown parameter; allowed: {', '.join(sorted(spec))}"
-                )
+                close = difflib.get_close_matches(key, list(spec), n=1)
+                hint = f"did you mean 'calibrator.{close[0]}'?" if close else f"allowed: {', '.join(sorted(spec))}"
+                raise CalibConfigError(f"calibrator.{key}: unknown parameter; {hint}")
             f = spec[key]
             lo, hi = f.metadata["lo"], f.metadata["hi"]
             kind = type(f.default)

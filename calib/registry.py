@@ -1,5 +1,6 @@
 """Calibrator registry: explicit built-ins plus the entry-point group "roadcal.calibrators" for third
-parties (an entry point names a callable taking keyword parameters and returning a Calibrator)."""
+parties (an entry point names a callable taking keyword parameters and returning a Calibrator). The loop
+always passes `seed` (the scenario's seed, for any random draws), so a factory must accept it."""
 
 from __future__ import annotations
 
@@ -37,4 +38,8 @@ def make_calibrator(name: str, **params: Any) -> Calibrator:
         raise CalibConfigError(
             f"calibrator '{name}' is not registered; known: {', '.join(available_calibrators())}"
         )
-    return plugins[name].load()(**params)
+    factory = plugins[name].load()
+    try:
+        return factory(**params)
+    except TypeError as exc:  # a plugin without the keyword: say so in one line, not a traceback
+        raise CalibConfigError(f"calibrator '{name}' rejects its parameters ({', '.join(params)}): {exc}") from None

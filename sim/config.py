@@ -282,6 +282,18 @@ def resolve_path(s: Scenario, value: str) -> Path:
     return p
 
 
+def with_absolute_paths(s: Scenario) -> Scenario:
+    """A copy whose file references (road.path, traffic.routes, sensor.model = "file:...") are absolute, so
+    the copy written to a run folder re-runs from there ("sumo:..." paths are left as they are)."""
+    changes: dict[str, Any] = {}
+    for key, value in (("road.path", s.road.path), ("traffic.routes", s.traffic.routes)):
+        if value and not value.startswith("sumo:"):
+            changes[key] = str(resolve_path(s, value).resolve())
+    if s.sensor.model.startswith("file:"):
+        changes["sensor.model"] = "file:" + str(resolve_path(s, s.sensor.model[len("file:"):]).resolve())
+    return with_overrides(s, **changes) if changes else s
+
+
 # ---- writing the resolved scenario -------------------------------------------------------------------
 
 def to_dict(obj: Any) -> Any:

@@ -88,7 +88,9 @@ class Network:
         """The road frame at `station_m` (metres along the reference lane, 3D).
 
         origin: the lane-centre point, interpolated within the shape segment containing the station;
-        X: that segment's unit direction (with grade); Z: the surface normal, up (no cross-slope:
+        X: the unit tangent (with grade), blended linearly in arc length between the directions of the
+        segments whose midpoints bracket the station (a polyline sampled from an arc then gives the arc's
+        tangent, not a chord that jumps at every vertex); Z: the surface normal, up (no cross-slope:
         Z = normalize(up − (up·X) X)); Y = Z × X, to the left of travel.
         """
         shape = self.lane_shape_world
@@ -98,10 +100,17 @@ class Network:
                                 f"'{self.reference_lane}'; expected [0, {s[-1]:.2f}]")
         # segment i spans [s[i], s[i+1]]; a station on a vertex takes the following segment
         i = int(np.clip(np.searchsorted(s, station_m, side="right") - 1, 0, len(s) - 2))
-        seg = shape[i + 1] - shape[i]
-        seg_len = float(np.linalg.norm(seg))
-        x = seg / seg_len
-        origin = shape[i] + seg * ((station_m - s[i]) / seg_len)
+        seg = np.diff(shape, axis=0)
+        seg_len = np.linalg.norm(seg, axis=1)
+        origin = shape[i] + seg[i] * ((station_m - s[i]) / seg_len[i])
+        directions, mid = seg / seg_len[:, None], (s[:-1] + s[1:]) / 2.0
+        j = int(np.clip(np.searchsorted(mid, station_m) - 1, 0, len(mid) - 1))  # mid[j] <= station < mid[j+1]
+        if j + 1 < len(mid) and mid[j] <= station_m:
+            w = (station_m - mid[j]) / (mid[j + 1] - mid[j])
+            x = (1.0 - w) * directions[j] + w * directions[j + 1]
+        else:  # before the first or after the last midpoint: the end segment's direction
+            x = directions[j]
+        x = x / np.linalg.norm(x)
         up = np.array([0.0, 0.0, 1.0])
         z = up - (up @ x) * x
         z /= np.linalg.norm(z)

@@ -23,7 +23,9 @@ from pathlib import Path
 from typing import Any, Protocol
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
+from sim.frames import R_world_vehicle
 from sim.world import (
     LABEL_CLUTTER,
     LABEL_ROAD,
@@ -63,13 +65,6 @@ class NullRecorder:
     def estimate(self, est, points_sensor) -> None: ...
     def error(self, err_deg) -> None: ...
     def close(self) -> None: ...
-
-
-def _quaternions_xyzw(heading_rad: np.ndarray, slope_rad: np.ndarray) -> np.ndarray:
-    """(n, 4) quaternions (x, y, z, w) of R_world_vehicle = Rz(heading) Ry(-slope)."""
-    from scipy.spatial.transform import Rotation
-
-    return Rotation.from_euler("ZY", np.stack([heading_rad, -slope_rad], axis=1)).as_quat()
 
 
 def blueprint():
@@ -140,18 +135,18 @@ class RerunRecorder:
         return self._frame_index % self.every_n_frames == 0
 
     def vehicles(self, states: VehicleStates, origin_world: np.ndarray) -> None:
-        """Truth boxes (centre at half height), labelled with SUMO ids."""
+        """Truth boxes (centre at half height), labelled with SUMO ids; the loop passes the poses at
+        mid-revolution, where they best overlay the motion-smeared scan."""
         rr = self.rr
         if len(states) == 0:
             self.rec.log("site/vehicles", rr.Clear(recursive=False))
             return
-        up = np.stack([-np.cos(states.heading_rad) * np.sin(states.slope_rad),
-                       -np.sin(states.heading_rad) * np.sin(states.slope_rad), np.cos(states.slope_rad)], axis=1)
-        centres = states.centre_world - origin_world + up * (states.height_m / 2)[:, None]
+        R = R_world_vehicle(states.heading_rad, states.slope_rad)  # (n, 3, 3); column 2 is the vehicle's up
+        centres = states.centre_world - origin_world + R[:, :, 2] * (states.height_m / 2)[:, None]
         half = np.stack([states.length_m, states.width_m, states.height_m], axis=1) / 2
         self.rec.log("site/vehicles", rr.Boxes3D(
             centers=centres.astype(np.float32), half_sizes=half.astype(np.float32),
-            quaternions=_quaternions_xyzw(states.heading_rad, states.slope_rad).astype(np.float32),
+            quaternions=Rotation.from_matrix(R).as_quat().astype(np.float32),  # (x, y, z, w)
             labels=[str(i) for i in states.ids], class_ids=np.full(len(states), LABEL_VEHICLE, np.uint16)))
 
     def truth(self, R_road_sensor: np.ndarray, rpy_deg: tuple[float, float, float]) -> None:

@@ -21,7 +21,7 @@ from typing import Any
 
 import numpy as np
 
-from sim.config import Scenario, to_toml
+from sim.config import Scenario, to_toml, with_absolute_paths
 from sim.record import NullRecorder, RerunRecorder
 from sim.score import MetricsWriter, PositioningScore, converged_after_vehicles, frame_row, reconvergence
 
@@ -121,11 +121,12 @@ def build_world(scenario: Scenario, rng: dict[str, np.random.Generator]) -> Worl
 def run_scenario(scenario: Scenario, out_dir: Path | None = None, *, progress: bool = True) -> RunResult:
     """Run `scenario` for its duration; writes scenario.toml, metrics.csv, summary.json, recording.rrd.
     Ctrl-C or SIGTERM ends it early with every output flushed (`complete: false`, `interrupted`)."""
-    previous_sigterm = signal.signal(signal.SIGTERM, _sigterm_as_interrupt)
+    previous = signal.getsignal(signal.SIGINT), signal.signal(signal.SIGTERM, _sigterm_as_interrupt)
     try:
         return _run(scenario, out_dir, progress)
     finally:
-        signal.signal(signal.SIGTERM, previous_sigterm)
+        signal.signal(signal.SIGINT, previous[0])
+        signal.signal(signal.SIGTERM, previous[1])
 
 
 @dataclass
@@ -137,7 +138,7 @@ class _Frame:
     R_true: np.ndarray
     true_rpy: tuple[float, float, float]
     scan: Any  # sim.lidar.LidarFrame
-    vehicles: Any  # VehicleStates at the frame's end
+    vehicles: Any  # VehicleStates at mid-revolution (truth boxes to draw against the scan)
     estimate: Future  # of (calib Estimate, seconds the update took)
 
 
@@ -160,8 +161,8 @@ class _Scoring:
         clock.lap("wait for calibrator")
         # score: against this frame's truth
         row = frame_row(f.index, f.t_run_s, est, f.R_true, f.true_rpy)
+        self.rows.append(row)  # before the write: an interrupt between them leaves the file one row short
         self.metrics.write(row)
-        self.rows.append(row)
         instance = f.scan.instance
         self.max_in_view = max(self.max_in_view, int(np.count_nonzero(np.bincount(instance[instance >= 0]))))
         if est.ready:
@@ -190,6 +191,7 @@ def _timed_update(calibrator, scan) -> tuple[Any, float]:
 
 def _run(scenario: Scenario, out_dir: Path | None, progress: bool) -> RunResult:
     from calib import Scan, make_calibrator
+    from sim.lidar import VehicleTrack
     from sim.traffic import TrafficSim
 
     t_build = time.perf_counter()
@@ -199,7 +201,7 @@ def _run(scenario: Scenario, out_dir: Path | None, progress: bool) -> RunResult:
     world = build_world(scenario, seeds(scenario.seed))
     out = run_dir(scenario, out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    (out / "scenario.toml").write_text(to_toml(scenario), encoding="utf-8")
+    (out / "scenario.toml").write_text(to_toml(with_absolute_paths(scenario)), encoding="utf-8")
     recorder = (RerunRecorder(out / "recording.rrd", f"{scenario.name}-{scenario.seed}",
                               every_n_frames=scenario.output.rrd_every_n_frames)
                 if scenario.output.rrd else NullRecorder())
@@ -211,22 +213,28 @@ def _run(scenario: Scenario, out_dir: Path | None, progress: bool) -> RunResult:
     frame_period_s = 1.0 / scenario.sensor.rate_hz
     n_frames = math.floor(scenario.duration_s * scenario.sensor.rate_hz + 1e-9)
     scoring = _Scoring(scenario, out, world, recorder, Progress(n_frames, progress))
-    interrupted = False
     clock = StageClock()
+    finished = False
     # The calibrator runs on its own thread, one frame behind: frame k is calibrated while SUMO steps and
     # the LiDAR scans frame k+1 (both release the GIL in numpy and Embree). Updates stay in frame order.
     pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="calibrator")
     pending: _Frame | None = None
     try:
         with TrafficSim(scenario, world.network, seed=scenario.seed) as traffic:
+            clock = StageClock()  # from here on: the frame loop (SUMO's start and warm-up apart)
             t_start_s = traffic.time_s
             before = after = traffic.states()
             for frame in range(n_frames):
                 t_run_s = frame * frame_period_s
                 stamp_s = t_start_s + t_run_s
-                # simulate: SUMO steps until the revolution's end is bracketed by two snapshots
+                # simulate: SUMO steps until the revolution [stamp, stamp + period] lies between two
+                # snapshots, the last at or before its start and the first at or after its end
+                if after.time_s <= stamp_s + 1e-9:
+                    before = after
                 while after.time_s < stamp_s + frame_period_s - 1e-9:
-                    before, after = after, traffic.step()
+                    after = traffic.step()
+                    if after.time_s <= stamp_s + 1e-9:
+                        before = after
                 clock.lap("simulate")
                 # scan: the mis-mount of this frame, vehicles placed at each firing time
                 R_true = world.mount.R_road_sensor(t_run_s)
@@ -239,20 +247,24 @@ def _run(scenario: Scenario, out_dir: Path | None, progress: bool) -> RunResult:
                 # score and record the previous frame while this one is calibrated
                 if pending is not None:
                     scoring.finish(pending, clock)
-                pending = _Frame(frame, t_run_s, R_true, world.mount.rpy_deg(t_run_s), scan, after, future)
+                boxes = VehicleTrack.between(before, after).states_at(stamp_s + frame_period_s / 2)
+                pending = _Frame(frame, t_run_s, R_true, world.mount.rpy_deg(t_run_s), scan, boxes, future)
             if pending is not None:
                 scoring.finish(pending, clock)
+        finished = True
     except KeyboardInterrupt:
-        interrupted = True  # the frame still being calibrated is not scored
+        pass  # the frame still being calibrated is not scored; the rest is flushed below
     finally:
+        signal.signal(signal.SIGINT, signal.SIG_IGN)  # a second Ctrl-C must not cut the flush short
+        signal.signal(signal.SIGTERM, signal.SIG_IGN)
         pool.shutdown(wait=True, cancel_futures=True)
         scoring.bar.close()
         scoring.metrics.close()
         recorder.close()
         world.lidar.close()
-        summary = _summary(scenario, scoring, clock, build_s, complete=not interrupted, oracle=oracle)
+        summary = _summary(scenario, scoring, clock, build_s, complete=finished, oracle=oracle)
         (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n", encoding="utf-8")
-    return RunResult(out_dir=out, frames=len(scoring.rows), interrupted=interrupted, summary=summary)
+    return RunResult(out_dir=out, frames=len(scoring.rows), interrupted=not finished, summary=summary)
 
 
 def _summary(scenario: Scenario, scoring: _Scoring, clock: StageClock, build_s: float, *, complete: bool,

@@ -75,7 +75,8 @@ def test_unknown_sensor_lists_the_catalogue(tmp_path, capsys):
 def test_unknown_calibrator_parameter_is_bad_input(tmp_path, capsys):
     assert main(["run", str(_scenario(tmp_path, '[calibrator]\nname = "wen2023"\nransac_iters = 5\n'))]) == 2
     err = capsys.readouterr().err
-    assert "calibrator.ransac_iters" in err and "ransac_iterations" in err and err.count("\n") == 1
+    assert "calibrator.ransac_iters: unknown parameter; did you mean 'calibrator.ransac_iterations'?" in err
+    assert err.count("\n") == 1
 
 
 def test_sweep_runs_each_scenario_and_writes_the_table(tmp_path, capsys):

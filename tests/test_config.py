@@ -5,7 +5,15 @@ from pathlib import Path
 
 import pytest
 
-from sim.config import Scenario, ScenarioError, load_scenario, parse_scenario, to_toml, with_overrides
+from sim.config import (
+    Scenario,
+    ScenarioError,
+    load_scenario,
+    parse_scenario,
+    to_toml,
+    with_absolute_paths,
+    with_overrides,
+)
 from tools.cli import catalogue_dir
 
 
@@ -73,3 +81,19 @@ def test_overrides_are_validated_like_the_file():
     assert with_overrides(s, **{"mount.yaw_deg": 3.0}).mount.yaw_deg == 3.0
     with pytest.raises(ScenarioError, match="duration_s = -1"):
         with_overrides(s, duration_s=-1)
+
+
+def test_written_copy_has_absolute_paths_so_it_reruns_from_the_run_folder(tmp_path):
+    site = tmp_path / "site"
+    site.mkdir()
+    (site / "s.toml").write_text('name = "s"\n[road]\nkind = "net"\npath = "nets/x.net.xml"\nreference_edge = "e"\n'
+                                 '[traffic]\nroutes = "sumo:tools/game/highway/highway.rou.xml"\n'
+                                 '[sensor]\nmodel = "file:beams.csv"\n')
+    copy = with_absolute_paths(load_scenario(site / "s.toml"))
+    assert copy.road.path == str(site / "nets/x.net.xml")
+    assert copy.traffic.routes == "sumo:tools/game/highway/highway.rou.xml"
+    assert copy.sensor.model == f"file:{site / 'beams.csv'}"
+    run = tmp_path / "runs" / "s"
+    run.mkdir(parents=True)
+    (run / "scenario.toml").write_text(to_toml(copy))
+    assert load_scenario(run / "scenario.toml").road.path == copy.road.path

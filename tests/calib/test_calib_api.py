@@ -29,10 +29,12 @@ def test_unknown_name_lists_the_known_ones():
     assert "\n" not in msg and isinstance(exc.value, ValueError)
 
 
-def test_unknown_parameter_names_the_key_and_the_allowed_keys():
-    with pytest.raises(CalibConfigError, match=r"calibrator\.ransac_iters: unknown parameter; allowed: .*"
-                                               r"ransac_iterations"):
+def test_unknown_parameter_names_the_key_and_the_closest_or_the_allowed_keys():
+    with pytest.raises(CalibConfigError) as exc:
         make_calibrator("wen2023", ransac_iters=10)
+    assert str(exc.value) == "calibrator.ransac_iters: unknown parameter; did you mean 'calibrator.ransac_iterations'?"
+    with pytest.raises(CalibConfigError, match=r"calibrator\.zzz: unknown parameter; allowed: .*ransac_iterations"):
+        make_calibrator("wen2023", zzz=1)
 
 
 @pytest.mark.parametrize(
