@@ -11,6 +11,7 @@ import subprocess
 import sys
 import time
 
+import numpy as np
 import pytest
 
 from sim.config import load_scenario, with_overrides
@@ -156,3 +157,41 @@ def test_oracle_mode_is_labelled_in_the_outputs(tmp_path):
     result = run_scenario(scenario, tmp_path, progress=False)
     assert result.summary["calibrator"] == "wen2023-oracle (ORACLE: true detections given)"
     assert result.summary["final"]["err_deg"] < 0.1  # true detections, same downstream method
+
+
+class _FailsAtFrame5:
+    """A calibrator that breaks mid-run (an internal failure, not an interrupt)."""
+
+    name, oracle = "fails", False
+
+    def __init__(self, **params):
+        self.frames = 0
+
+    def update(self, scan):
+        self.frames += 1
+        if self.frames == 5:
+            raise RuntimeError("calibrator broke")
+        from calib import Diagnostics, Estimate
+
+        return Estimate(ready=False, R=np.eye(3), roll_deg=0.0, pitch_deg=0.0, yaw_deg=0.0, vehicles_fitted=0,
+                        uncertainty_deg=180.0, diagnostics=Diagnostics())
+
+    def reset(self):
+        self.frames = 0
+
+
+def test_an_internal_failure_is_not_reported_complete(tmp_path, monkeypatch):
+    from calib import registry
+
+    monkeypatch.setitem(registry.BUILTIN, "fails", _FailsAtFrame5)
+    scenario = _short("straight", duration_s=3.0, **{"output.rrd": False, "calibrator.name": "fails"})
+    with pytest.raises(RuntimeError, match="calibrator broke"):
+        run_scenario(scenario, tmp_path, progress=False)
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["complete"] is False and summary["frames"] == len(read_metrics(tmp_path)) == 4
+
+
+def test_sumo_steps_shorter_than_a_revolution(tmp_path):
+    scenario = _short("straight", duration_s=5.0, step_s=0.025, **{"output.rrd": False})
+    result = run_scenario(scenario, tmp_path, progress=False)
+    assert result.summary["complete"] and result.frames == 50 and result.summary["max_vehicles_in_view"] >= 1
