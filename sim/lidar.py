@@ -252,6 +252,11 @@ class Lidar:
         self._background: _Background | None = None
 
     # -- 1. background --------------------------------------------------------------------------------
+    def ray_directions_local(self, R_road_sensor: np.ndarray) -> np.ndarray:
+        """(columns · B, 3) float32 unit directions of every ray in the sensor-local frame (world axes), in
+        firing order: the rays a frame casts (benchmarks cast the same rays through raw Embree)."""
+        return (self.dirs_sensor @ (self.R_world_road @ np.asarray(R_road_sensor, np.float64)).T).astype(np.float32)
+
     def _static_background(self, R_local_sensor: np.ndarray) -> _Background:
         key = R_local_sensor.tobytes()
         if self._background is not None and self._background.key == key:

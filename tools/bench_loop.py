@@ -81,7 +81,7 @@ def _raw_frame_costs_s(scenario, world, reps: int = 7) -> tuple[float, float, fl
     frame = world.lidar.scan(after.time_s - scenario.step_s, R, before, after)
     scene, _ = raw_embree_scene(world.scene, place_vehicles(vehicle_templates(), after),
                                 world.site.sensor_origin_world)
-    dirs = world.lidar._background.dirs_local
+    dirs = world.lidar.ray_directions_local(R)
     origins = np.zeros_like(dirs)
     scene.run(origins[:1], dirs[:1], output=1)  # BVH build, not charged
     background = np.full((int(frame.ring.max()) + 1, scenario.sensor.columns), 200.0, np.float32)

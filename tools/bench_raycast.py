@@ -102,7 +102,7 @@ def bench_case(name: str, model: str, columns: int, threads: int, world, states,
     frame = lidar.scan(0.0, R_road_sensor, s0, s1)  # warm-up: casts and caches the static background
     # (a) the same rays on one committed scene: static + every vehicle at its pose (sensor-local frame)
     raw, n_triangles = raw_embree_scene(scene, place_vehicles(templates, s0), site.sensor_origin_world)
-    dirs = lidar._background.dirs_local
+    dirs = lidar.ray_directions_local(R_road_sensor)
     origins = np.zeros_like(dirs)
     raw.run(origins[:1], dirs[:1], output=1)  # commit (BVH build) outside the timing
     t_raw, t_project = _interleaved_median_s(lambda: raw.run(origins, dirs, output=1),
