@@ -13,6 +13,7 @@ import json
 import math
 import signal
 import sys
+import threading
 import time
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
@@ -34,9 +35,18 @@ class RunResult:
     summary: dict
 
 
-def _sigterm_as_interrupt(signum, frame):
-    """SIGTERM unwinds the run like Ctrl-C, so outputs are flushed the same way."""
-    raise KeyboardInterrupt
+class _StopRequest:
+    """Ctrl-C or SIGTERM asks the loop to stop at the next frame boundary, so every scored frame is also
+    recorded; a second signal stops at once (KeyboardInterrupt), and outputs are flushed either way."""
+
+    def __init__(self) -> None:
+        self.requested = False
+        self.flushing = False  # set while outputs are written: then signals only repeat the request
+
+    def __call__(self, signum, frame) -> None:
+        if self.requested and not self.flushing:
+            raise KeyboardInterrupt
+        self.requested = True
 
 
 def run_dir(scenario: Scenario, out_dir: Path | None) -> Path:
@@ -121,12 +131,15 @@ def build_world(scenario: Scenario, rng: dict[str, np.random.Generator]) -> Worl
 def run_scenario(scenario: Scenario, out_dir: Path | None = None, *, progress: bool = True) -> RunResult:
     """Run `scenario` for its duration; writes scenario.toml, metrics.csv, summary.json, recording.rrd.
     Ctrl-C or SIGTERM ends it early with every output flushed (`complete: false`, `interrupted`)."""
-    previous = signal.getsignal(signal.SIGINT), signal.signal(signal.SIGTERM, _sigterm_as_interrupt)
+    stop = _StopRequest()
+    in_main_thread = threading.current_thread() is threading.main_thread()  # only it may set handlers
+    previous = (signal.signal(signal.SIGINT, stop), signal.signal(signal.SIGTERM, stop)) if in_main_thread else None
     try:
-        return _run(scenario, out_dir, progress)
+        return _run(scenario, out_dir, progress, stop)
     finally:
-        signal.signal(signal.SIGINT, previous[0])
-        signal.signal(signal.SIGTERM, previous[1])
+        if previous is not None:
+            signal.signal(signal.SIGINT, previous[0])
+            signal.signal(signal.SIGTERM, previous[1])
 
 
 @dataclass
@@ -189,7 +202,7 @@ def _timed_update(calibrator, scan) -> tuple[Any, float]:
     return calibrator.update(scan), time.perf_counter() - t0
 
 
-def _run(scenario: Scenario, out_dir: Path | None, progress: bool) -> RunResult:
+def _run(scenario: Scenario, out_dir: Path | None, progress: bool, stop: _StopRequest) -> RunResult:
     from calib import Scan, make_calibrator
     from sim.lidar import VehicleTrack
     from sim.traffic import TrafficSim
@@ -225,6 +238,8 @@ def _run(scenario: Scenario, out_dir: Path | None, progress: bool) -> RunResult:
             t_start_s = traffic.time_s
             before = after = traffic.states()
             for frame in range(n_frames):
+                if stop.requested:
+                    break
                 t_run_s = frame * frame_period_s
                 stamp_s = t_start_s + t_run_s
                 # simulate: SUMO steps until the revolution [stamp, stamp + period] lies between two
@@ -251,12 +266,11 @@ def _run(scenario: Scenario, out_dir: Path | None, progress: bool) -> RunResult:
                 pending = _Frame(frame, t_run_s, R_true, world.mount.rpy_deg(t_run_s), scan, boxes, future)
             if pending is not None:
                 scoring.finish(pending, clock)
-        finished = True
+        finished = not stop.requested
     except KeyboardInterrupt:
-        pass  # the frame still being calibrated is not scored; the rest is flushed below
+        pass  # a second signal: the frame in hand is dropped; the rest is flushed below
     finally:
-        signal.signal(signal.SIGINT, signal.SIG_IGN)  # a second Ctrl-C must not cut the flush short
-        signal.signal(signal.SIGTERM, signal.SIG_IGN)
+        stop.flushing = True  # a further signal must not cut the flush short
         pool.shutdown(wait=True, cancel_futures=True)
         scoring.bar.close()
         scoring.metrics.close()
