@@ -226,7 +226,7 @@ def _run(scenario: Scenario, out_dir: Path | None, progress: bool, stop: _StopRe
     frame_period_s = 1.0 / scenario.sensor.rate_hz
     n_frames = math.floor(scenario.duration_s * scenario.sensor.rate_hz + 1e-9)
     scoring = _Scoring(scenario, out, world, recorder, Progress(n_frames, progress))
-    clock = StageClock()
+    clock = StageClock()  # restarted once SUMO runs; this one only times a failed start
     finished = False
     # The calibrator runs on its own thread, one frame behind: frame k is calibrated while SUMO steps and
     # the LiDAR scans frame k+1 (both release the GIL in numpy and Embree). Updates stay in frame order.
