@@ -56,3 +56,20 @@ def test_empty_frame_and_ascii_reader(tmp_path):
     data = read_pcd(tmp_path / "a.pcd")
     np.testing.assert_array_equal(data["x"], np.float32([1.5, -4.0]))
     np.testing.assert_array_equal(data["z"], np.float32([3.0, 6.25]))
+
+
+def test_an_independent_reader_gets_the_same_fields_and_values(tmp_path):
+    from pypcd4 import PointCloud  # a third-party PCD v0.7 reader (PCL's format), not our read_pcd
+
+    frame = _frame(2000, seed=3)
+    path = tmp_path / "000002.pcd"
+    write_pcd(path, frame)
+    cloud = PointCloud.from_path(str(path))
+    assert cloud.fields == ("x", "y", "z", "intensity", "ring", "time", "label", "instance")
+    assert cloud.types == (np.float32, np.float32, np.float32, np.float32, np.uint16, np.float32, np.uint8,
+                           np.int32)
+    table = cloud.numpy()
+    np.testing.assert_array_equal(table[:, :3].astype(np.float32), frame.points_sensor)
+    np.testing.assert_array_equal(table[:, 4], frame.ring)
+    np.testing.assert_array_equal(table[:, 6], frame.label)
+    np.testing.assert_array_equal(table[:, 7], frame.instance)
