@@ -91,3 +91,12 @@ def test_sweep_runs_each_scenario_and_writes_the_table(tmp_path, capsys):
 def test_sweep_validates_every_scenario_before_running(tmp_path, capsys):
     assert main(["sweep", "straight", str(tmp_path / "missing.toml"), "--out", str(tmp_path / "o")]) == 2
     assert not (tmp_path / "o").exists()
+
+
+def test_bench_prints_one_json_object_with_a_ratio(capsys):
+    import json
+
+    assert main(["bench", "calib", "--json", "--frames", "2", "--case", "os1-64-1024x10-20veh"]) == 0
+    figures = json.loads(capsys.readouterr().out)
+    assert figures["bench"] == "calib" and figures["case"] == "os1-64-1024x10-20veh"
+    assert figures["ratio"] == pytest.approx(figures["baseline_fps"] / figures["fps"], rel=1e-9)

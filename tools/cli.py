@@ -51,7 +51,8 @@ def _parser() -> argparse.ArgumentParser:
     view = sub.add_parser("view", help="open a recording in the rerun viewer")
     view.add_argument("target", type=Path, help="a run folder or a .rrd file")
     bench = sub.add_parser("bench", help="benchmarks, as ratios against a baseline measured in the same run")
-    bench.add_argument("name", choices=BENCHES)
+    bench.add_argument("name", nargs="?", choices=BENCHES, help="one benchmark (default: all, in turn)")
+    bench.add_argument("--json", action="store_true", help="print one JSON object of figures per benchmark")
     bench.add_argument("rest", nargs=argparse.REMAINDER, help="options of the benchmark (e.g. --json)")
     return p
 
@@ -129,8 +130,11 @@ def _cmd_view(args: argparse.Namespace) -> int:
 def _cmd_bench(args: argparse.Namespace) -> int:
     import importlib
 
-    module = importlib.import_module(f"tools.bench_{args.name}")
-    return module.main(args.rest)
+    for name in [args.name] if args.name else BENCHES:
+        rc = importlib.import_module(f"tools.bench_{name}").main(["--json"] * args.json + args.rest)
+        if rc != EXIT_OK:
+            return rc
+    return EXIT_OK
 
 
 COMMANDS = {"run": _cmd_run, "sweep": _cmd_sweep, "scenarios": _cmd_scenarios, "sensors": _cmd_sensors, "report": _cmd_report,
