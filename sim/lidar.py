@@ -58,6 +58,8 @@ class LidarFrame:
     label         : (n,) uint8, LABEL_ROAD / TERRAIN / CLUTTER / VEHICLE
     instance      : (n,) int32, index into `vehicle_ids`, −1 for static surfaces
     vehicle_ids   : (V,) str, SUMO ids: the rows of states_t0, then those only in states_t1
+    vehicles_mid  : VehicleStates of those V vehicles at mid-revolution (truth, for drawing boxes against
+                    the motion-smeared scan), or None
     """
 
     stamp_s: float
@@ -68,6 +70,7 @@ class LidarFrame:
     label: np.ndarray
     instance: np.ndarray
     vehicle_ids: np.ndarray
+    vehicles_mid: VehicleStates | None = None
 
     def __len__(self) -> int:
         return len(self.points_sensor)
@@ -461,7 +464,8 @@ class Lidar:
             label, instance = label[keep], instance[keep]
         return LidarFrame(stamp_s=float(stamp_s), points_sensor=points, time_s=time_s, ring=ring,
                           intensity=intensity, label=label, instance=instance,
-                          vehicle_ids=np.asarray(track.ids, dtype=str) if len(track) else np.zeros(0, dtype=str))
+                          vehicle_ids=np.asarray(track.ids, dtype=str) if len(track) else np.zeros(0, dtype=str),
+                          vehicles_mid=track.states_at(stamp_s + 0.5 / cfg.rate_hz))
 
     def close(self) -> None:
         self.caster.close()

@@ -151,7 +151,6 @@ class _Frame:
     R_true: np.ndarray
     true_rpy: tuple[float, float, float]
     scan: Any  # sim.lidar.LidarFrame
-    vehicles: Any  # VehicleStates at mid-revolution (truth boxes to draw against the scan)
     estimate: Future  # of (calib Estimate, seconds the update took)
 
 
@@ -184,7 +183,7 @@ class _Scoring:
         # record
         rec = self.recorder
         rec.frame(f.index, f.t_run_s)
-        rec.vehicles(f.vehicles, self.world.site.sensor_origin_world)
+        rec.vehicles(f.scan.vehicles_mid, self.world.site.sensor_origin_world)  # truth at mid-revolution
         rec.truth(f.R_true, f.true_rpy)
         rec.scan(f.scan.points_sensor, f.scan.label, f.scan.intensity)
         rec.estimate(est, f.scan.points_sensor)
@@ -204,7 +203,6 @@ def _timed_update(calibrator, scan) -> tuple[Any, float]:
 
 def _run(scenario: Scenario, out_dir: Path | None, progress: bool, stop: _StopRequest) -> RunResult:
     from calib import Scan, make_calibrator
-    from sim.lidar import VehicleTrack
     from sim.traffic import TrafficSim
 
     t_build = time.perf_counter()
@@ -262,8 +260,7 @@ def _run(scenario: Scenario, out_dir: Path | None, progress: bool, stop: _StopRe
                 # score and record the previous frame while this one is calibrated
                 if pending is not None:
                     scoring.finish(pending, clock)
-                boxes = VehicleTrack.between(before, after).states_at(stamp_s + frame_period_s / 2)
-                pending = _Frame(frame, t_run_s, R_true, world.mount.rpy_deg(t_run_s), scan, boxes, future)
+                pending = _Frame(frame, t_run_s, R_true, world.mount.rpy_deg(t_run_s), scan, future)
             if pending is not None:
                 scoring.finish(pending, clock)
         finished = not stop.requested
