@@ -27,6 +27,13 @@ def geodesic_deg(R_a: np.ndarray, R_b: np.ndarray) -> float:
     return float(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))))
 
 
+def forward_world(heading_rad: np.ndarray, slope_rad: np.ndarray) -> np.ndarray:
+    """(n, 3) unit forward axes of vehicles (R_world_vehicle's first column): yaw `heading_rad`, nose up
+    by `slope_rad`."""
+    heading, slope = np.asarray(heading_rad, dtype=np.float64), np.asarray(slope_rad, dtype=np.float64)
+    return np.stack([np.cos(heading) * np.cos(slope), np.sin(heading) * np.cos(slope), np.sin(slope)], axis=-1)
+
+
 def R_world_vehicle(heading_rad: np.ndarray, slope_rad: np.ndarray) -> np.ndarray:
     """(n, 3, 3) rotations of vehicles: yaw `heading_rad` (counter-clockwise from world +x), then nose up by
     `slope_rad` (positive uphill). Vectorised over n vehicles."""
@@ -35,7 +42,7 @@ def R_world_vehicle(heading_rad: np.ndarray, slope_rad: np.ndarray) -> np.ndarra
     ch, sh, cs, ss = np.cos(heading), np.sin(heading), np.cos(slope), np.sin(slope)
     R = np.empty((heading.size, 3, 3))
     # columns: forward = (ch cs, sh cs, ss), left = (-sh, ch, 0), up = forward × left
-    R[:, :, 0] = np.stack([ch * cs, sh * cs, ss], axis=1)
+    R[:, :, 0] = forward_world(heading, slope)
     R[:, :, 1] = np.stack([-sh, ch, np.zeros_like(ch)], axis=1)
     R[:, :, 2] = np.stack([-ch * ss, -sh * ss, cs], axis=1)
     return R

@@ -25,7 +25,7 @@ import numpy as np
 import trimesh
 
 from sim.config import SensorConfig
-from sim.frames import R_world_vehicle
+from sim.frames import R_world_vehicle, forward_world
 from sim.raycast import ParallelCaster, SceneCaster, VehicleCaster
 from sim.sensors import SensorSpec, check_sensor_config
 from sim.vehicles import template_keys
@@ -129,8 +129,7 @@ class VehicleTrack:
         interp = np.zeros(len(c0), dtype=bool)
         interp[:n_a] = both & (dt > 0)
         t0 = np.concatenate([np.full(n_a, float(a.time_s)), np.full(len(nb), float(b.time_s))])
-        forward = np.stack([np.cos(h) * np.cos(s), np.sin(h) * np.cos(s), np.sin(s)], axis=1)
-        vel = np.where(interp[:, None], 0.0, v[:, None] * forward)
+        vel = np.where(interp[:, None], 0.0, v[:, None] * forward_world(h, s).reshape(-1, 3))
         dh = np.where(interp, (h1 - h + np.pi) % (2 * np.pi) - np.pi, 0.0)
         return VehicleTrack(
             ids=cat("ids", object), vtype=cat("vtype", object), vclass=cat("vclass", object),

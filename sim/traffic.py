@@ -26,7 +26,7 @@ import numpy as np
 
 from sim.config import Scenario, resolve_path
 from sim.errors import ScenarioError
-from sim.frames import heading_rad_from_sumo_angle
+from sim.frames import forward_world, heading_rad_from_sumo_angle
 from sim.network import Network
 from sim.vtypes import VTYPES
 from sim.world import VehicleStates
@@ -163,8 +163,7 @@ class TrafficSim:
         slope = np.radians(np.array([v.getSlope(i) for i in ids], dtype=np.float64))
         speed = np.array([v.getSpeed(i) for i in ids], dtype=np.float64)
         length, width, height = (np.array([d[k] for d in dims], dtype=np.float64) for k in (1, 2, 3))
-        forward = np.stack([np.cos(slope) * np.cos(heading), np.cos(slope) * np.sin(heading), np.sin(slope)],
-                           axis=1)
+        forward = forward_world(heading, slope).reshape(n, 3)
         return VehicleStates(
             time_s=self.time_s, ids=np.array(ids, dtype=str), vtype=np.array(vtype, dtype=str),
             vclass=np.array([d[0] for d in dims], dtype=str),
