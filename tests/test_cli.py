@@ -145,6 +145,10 @@ def test_bench_without_a_name_runs_every_bench_in_turn_with_its_json(capsys, mon
         assert c["rays"] == (128 * 2048 if "os1-128" in c["case"] else 64 * 1024)
         assert 0 < c["vehicle_points"] < c["points"] <= c["rays"] and c["triangles"] > 0
     assert sorted(c["threads"] for c in raycast["cases"]) == [1, 2, 2]
+    one, two = (next(c for c in raycast["cases"] if c["case"] == f"os1-128 2048x10, 40 vehicles, {n}")
+                for n in ("1 thread", "2 threads"))
+    assert one["raw_ms"] == two["raw_ms"]  # one raw cast timed in turn with both scans
+    assert raycast["threads_2_over_1"] == pytest.approx(two["project_ms"] / one["project_ms"], abs=0.002)
     # calib: the simulator's OS1-128 frames (about 40 vehicles in view) first, then the synthetic cases
     assert calib["case"] == "sim-os1-128-2048x10-40veh" and calib["cases"][0]["case"] == calib["case"]
     sim = calib["cases"][0]
@@ -156,6 +160,12 @@ def test_bench_without_a_name_runs_every_bench_in_turn_with_its_json(capsys, mon
     assert [c["case"].endswith(("recording off", "recording on")[i % 2]) for i, c in enumerate(loop["cases"])] == [True] * 4
     assert {c["rays"] for c in loop["cases"]} == {64 * 1024, 128 * 2048}
     assert all(c["sim_s"] == pytest.approx(0.1) for c in loop["cases"])
+    # raw_casts_per_frame: loop time per frame over the raw cast of that frame's rays, targets by recording
+    assert loop["raw_casts_per_frame"] == loop["cases"][2]["raw_casts_per_frame"]
+    for c in loop["cases"]:
+        assert c["raw_casts_per_frame"] == pytest.approx(c["loop_s"] / c["frames"] / (c["raw_cast_ms"] / 1e3),
+                                                         rel=0.02, abs=0.002)
+        assert c["raw_casts_target"] == (0.7 if c["case"].endswith("recording on") else 0.5)
 
 
 def test_sensors_lists_every_model_with_its_beam_table(capsys):

@@ -8,7 +8,9 @@ costs of the same stages:
            at its pose (the physical limit of the ray casting; the BVH build is not charged);
   calib  — one numpy range-image comparison of the frame's points (tools/bench_calib.baseline_pass);
   record — (recording on only) the raw scan logged as one rerun Points3D per logged frame.
-ratio = loop wall time / baseline; realtime_factor = simulated seconds / loop wall seconds.
+ratio = loop wall time / baseline; realtime_factor = simulated seconds / loop wall seconds;
+raw_casts_per_frame = loop wall time per frame / the raw cast above (issue 10's yardstick, with its targets:
+<= 0.5 recording off, <= 0.7 recording on).
 
 Cases: the default scenario (scenarios/straight.toml) and OS1-128 2048×10 with ~40 vehicles (a 3+3-lane
 two-way road at 4000 veh/h per direction), each with recording off (the headline) and on.
@@ -27,6 +29,7 @@ from pathlib import Path
 import numpy as np
 
 HEADLINE = "os1-128 2048x10, ~40 vehicles, recording off"
+RAW_CASTS_TARGET = {False: 0.5, True: 0.7}  # loop time per frame in raw casts, by recording on/off (issue 10)
 
 
 def default_scenario(duration_s: float):
@@ -123,6 +126,9 @@ def bench_case(name: str, scenario, rrd: bool) -> dict:
     return {"case": f"{name}, recording {'on' if rrd else 'off'}", "frames": frames, "rays": rays,
             "vehicles_on_road": vehicles, "sim_s": s["sim_duration_s"], "loop_s": s["wall_s"],
             "realtime_factor": s["realtime_factor"], "stage_s": s["stage_wall_s"],
+            "raw_cast_ms": round(cast_s * 1e3, 2),
+            "raw_casts_per_frame": round(s["wall_s"] / max(frames, 1) / cast_s, 3),
+            "raw_casts_target": RAW_CASTS_TARGET[rrd],
             "baseline_s": round(baseline_s, 3), "baseline_realtime_factor": round(s["sim_duration_s"] / baseline_s, 2),
             "ratio": round(s["wall_s"] / baseline_s, 3)}
 
@@ -142,15 +148,17 @@ def main(argv: list[str] | None = None) -> int:
     head = next(c for c in cases if c["case"] == HEADLINE)
     if args.json:
         print(json.dumps({"bench": "loop", "case": HEADLINE, "ratio": head["ratio"],
-                          "realtime_factor": head["realtime_factor"], "cases": cases}))
+                          "realtime_factor": head["realtime_factor"],
+                          "raw_casts_per_frame": head["raw_casts_per_frame"], "cases": cases}))
         return 0
-    print(f"{'case':55s} {'RTF':>7s} {'raw RTF':>8s} {'ratio':>6s}  stages [s]")
+    print(f"{'case':55s} {'RTF':>7s} {'raw RTF':>8s} {'ratio':>6s} {'casts/frame':>11s} {'target':>6s}  stages [s]")
     for c in cases:
         stages = " ".join(f"{k} {v:.2f}" for k, v in c["stage_s"].items())
         print(f"{c['case']:55s} {c['realtime_factor']:7.2f} {c['baseline_realtime_factor']:8.2f} "
-              f"{c['ratio']:6.2f}  {stages}")
-    print(f"headline ({HEADLINE}): {head['realtime_factor']:.1f}x real time, ratio {head['ratio']:.2f} "
-          "(targets: >= 10x real time recording off, >= 3x on)")
+              f"{c['ratio']:6.2f} {c['raw_casts_per_frame']:11.3f} {c['raw_casts_target']:6.1f}  {stages}")
+    print(f"headline ({HEADLINE}): {head['realtime_factor']:.1f}x real time, ratio {head['ratio']:.2f}, "
+          f"{head['raw_casts_per_frame']:.3f} raw casts per frame (raw cast {head['raw_cast_ms']:.1f} ms; "
+          "targets: <= 0.5 raw casts per frame recording off, <= 0.7 on)")
     return 0
 
 

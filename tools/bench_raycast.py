@@ -8,7 +8,9 @@ In one process, on the same scene and the same rays:
 Scene: the default straight road (400 m, 3 lanes, terrain, clutter 0.5) from sim.world.network/sim.world.scene and the
 vehicle meshes of sim.world.vehicles; 40 vehicles over ±120 m of the site at 25–33 m/s; the sensor mis-mounted by
 (roll, pitch, yaw) = (0.8, -1.2, 2.5) deg as in scenarios/straight.toml. Times are medians of --frames runs,
-raw and project alternating so that both see the same machine load.
+raw and project alternating so that both see the same machine load; the OS1-128 scan on 1 and on 2 threads
+alternates with the same raw cast, so `threads_2_over_1` (2-thread scan time over 1-thread) is one run's ratio.
+Targets (issue 10): scan <= 0.25 raw casts; 2 threads faster than 1 (threads_2_over_1 < 1).
 
     python -m tools.bench_raycast [--frames N] [--json]
 """
@@ -61,15 +63,15 @@ def _traffic(site, n: int, seed: int, dt_s: float = 0.1):
     return at(0.0), at(dt_s)
 
 
-def _interleaved_median_s(fn_a, fn_b, reps: int) -> tuple[float, float]:
-    """Median times of two functions run alternately (so both see the same machine load), seconds."""
-    times_a, times_b = [], []
+def _interleaved_median_s(fns, reps: int) -> list[float]:
+    """Median times of functions run in turn (so all see the same machine load), seconds."""
+    times = [[] for _ in fns]
     for _ in range(reps):
-        for fn, times in ((fn_a, times_a), (fn_b, times_b)):
+        for fn, ts in zip(fns, times, strict=True):
             t0 = time.perf_counter()
             fn()
-            times.append(time.perf_counter() - t0)
-    return float(np.median(times_a)), float(np.median(times_b))
+            ts.append(time.perf_counter() - t0)
+    return [float(np.median(ts)) for ts in times]
 
 
 def raw_embree_scene(scene, vehicles_mesh, origin_world: np.ndarray):
@@ -85,7 +87,10 @@ def raw_embree_scene(scene, vehicles_mesh, origin_world: np.ndarray):
     return raw, len(faces)
 
 
-def bench_case(name: str, model: str, columns: int, threads: int, world, states, reps: int) -> dict:
+def bench_cases(name: str, model: str, columns: int, threads: tuple[int, ...], world, states, reps: int
+                ) -> list[dict]:
+    """One case per thread count: the scan on `threads[i]` threads against the same raw cast, all timed in
+    turn in one loop."""
     from sim.config import SensorConfig
     from sim.frames import R_from_rpy_deg
     from sim.sensor.catalogue import get_sensor
@@ -95,29 +100,34 @@ def bench_case(name: str, model: str, columns: int, threads: int, world, states,
     _, site, scene = world
     s0, s1 = states
     R_road_sensor = R_from_rpy_deg(*MIS_MOUNT_RPY_DEG)
-    cfg = SensorConfig(model=model, columns=columns, rate_hz=10.0, range_noise_m=0.03, threads=threads)
     templates = vehicle_templates()
-    lidar = Lidar(get_sensor(model), cfg, scene, templates, site.sensor_origin_world, site.R_world_road,
-                  np.random.default_rng(1))
-    frame = lidar.scan(0.0, R_road_sensor, s0, s1)  # warm-up: casts and caches the static background
+    lidars = [Lidar(get_sensor(model), SensorConfig(model=model, columns=columns, rate_hz=10.0, range_noise_m=0.03,
+                                                    threads=n), scene, templates, site.sensor_origin_world,
+                    site.R_world_road, np.random.default_rng(1)) for n in threads]
+    frame = lidars[0].scan(0.0, R_road_sensor, s0, s1)  # warm-up: casts and caches the static background
+    for lidar in lidars[1:]:
+        lidar.scan(0.0, R_road_sensor, s0, s1)
     # (a) the same rays on one committed scene: static + every vehicle at its pose (sensor-local frame)
     raw, n_triangles = raw_embree_scene(scene, place_vehicles(templates, s0), site.sensor_origin_world)
-    dirs = lidar.ray_directions_local(R_road_sensor)
+    dirs = lidars[0].ray_directions_local(R_road_sensor)
     origins = np.zeros_like(dirs)
     raw.run(origins[:1], dirs[:1], output=1)  # commit (BVH build) outside the timing
-    t_raw, t_project = _interleaved_median_s(lambda: raw.run(origins, dirs, output=1),
-                                             lambda: lidar.scan(0.0, R_road_sensor, s0, s1), reps)
-    lidar.close()
+    t_raw, *t_projects = _interleaved_median_s(
+        [lambda: raw.run(origins, dirs, output=1)]
+        + [lambda lidar=lidar: lidar.scan(0.0, R_road_sensor, s0, s1) for lidar in lidars], reps)
+    for lidar in lidars:
+        lidar.close()
     rays = len(dirs)
-    return {"case": name, "rays": rays, "threads": threads, "points": len(frame),
-            "vehicle_points": int((frame.label == 4).sum()), "triangles": n_triangles,
-            "raw_ms": round(t_raw * 1e3, 2), "project_ms": round(t_project * 1e3, 2),
-            "raw_mrays_s": round(rays / t_raw / 1e6, 2), "project_mrays_s": round(rays / t_project / 1e6, 2),
-            "ratio": round(t_project / t_raw, 3)}
+    return [{"case": f"{name}, {n} thread{'s' if n > 1 else ''}", "rays": rays, "threads": n, "points": len(frame),
+             "vehicle_points": int((frame.label == 4).sum()), "triangles": n_triangles,
+             "raw_ms": round(t_raw * 1e3, 2), "project_ms": round(t_project * 1e3, 2),
+             "raw_mrays_s": round(rays / t_raw / 1e6, 2), "project_mrays_s": round(rays / t_project / 1e6, 2),
+             "ratio": round(t_project / t_raw, 3)} for n, t_project in zip(threads, t_projects, strict=True)]
 
 
 MIS_MOUNT_RPY_DEG = (0.8, -1.2, 2.5)  # scenarios/straight.toml's mis-mount
 HEADLINE = "os1-128 2048x10, 40 vehicles, 2 threads"
+HEADLINE_1_THREAD = "os1-128 2048x10, 40 vehicles, 1 thread"
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -128,17 +138,16 @@ def main(argv: list[str] | None = None) -> int:
 
     world = _world(seed=42)
     states = _traffic(world[1], 40, seed=7)
-    cases = [
-        bench_case("os1-128 2048x10, 40 vehicles, 1 thread", "ouster-os1-128", 2048, 1, world, states, args.frames),
-        bench_case(HEADLINE, "ouster-os1-128", 2048, 2, world, states, args.frames),
-        bench_case("default scenario: os1-64 1024x10, 40 vehicles, 2 threads", "ouster-os1-64", 1024, 2, world,
-                   states, args.frames),
-    ]
+    cases = [*bench_cases("os1-128 2048x10, 40 vehicles", "ouster-os1-128", 2048, (1, 2), world, states, args.frames),
+             *bench_cases("default scenario: os1-64 1024x10, 40 vehicles", "ouster-os1-64", 1024, (2,), world,
+                          states, args.frames)]
     head = next(c for c in cases if c["case"] == HEADLINE)
+    one = next(c for c in cases if c["case"] == HEADLINE_1_THREAD)
+    threads_2_over_1 = round(head["project_ms"] / one["project_ms"], 3)
     scene_note = "sim.world.scene.build_static_scene (straight 400 m, 3 lanes, terrain, clutter 0.5) + sim.world.vehicles"
     if args.json:
-        print(json.dumps({"bench": "raycast", "case": HEADLINE, "ratio": head["ratio"], "scene": scene_note,
-                          "cases": cases}))
+        print(json.dumps({"bench": "raycast", "case": HEADLINE, "ratio": head["ratio"],
+                          "threads_2_over_1": threads_2_over_1, "scene": scene_note, "cases": cases}))
         return 0
     print(f"raycast bench — scene: {scene_note}; {cases[0]['triangles']} triangles in the raw scene")
     print(f"{'case':58s} {'rays':>8s} {'raw Mrays/s':>12s} {'project Mrays/s':>16s} {'b/a':>6s}")
@@ -146,7 +155,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{c['case']:58s} {c['rays']:8d} {c['raw_mrays_s']:12.2f} {c['project_mrays_s']:16.2f} "
               f"{c['ratio']:6.3f}   ({c['raw_ms']:.1f} ms vs {c['project_ms']:.1f} ms, "
               f"{c['vehicle_points']} vehicle points)")
-    print(f"headline ({HEADLINE}): b/a = {head['ratio']:.3f} (target <= 1.0)")
+    print(f"headline ({HEADLINE}): b/a = {head['ratio']:.3f} (target <= 0.25); 2 threads over 1: "
+          f"{threads_2_over_1:.3f} (target < 1)")
     return 0
 
 
