@@ -7,11 +7,16 @@ its pixel's ±1-column neighbours by more than `margin_m` (the neighbour minimum
 and depth edges). A point farther than the background by the margin shows the background was wrong
 there (a parked car left): the pixel heals; when many do at once the scene moved (a mount change) and
 the model is relearned.
+
+The per-point passes are numba kernels (one pass each over the frame's points instead of numpy's
+several); they compute exactly what the numpy expressions beside them in the comments do, in the same
+float32 arithmetic, so the masks are bit-identical.
 """
 
 from __future__ import annotations
 
 import numpy as np
+from numba import njit
 
 
 class RangeBackground:
@@ -41,32 +46,79 @@ class RangeBackground:
     def classify(self, pixel: np.ndarray, range_m: np.ndarray) -> tuple[np.ndarray | None, bool]:
         """One frame: learn, or split into foreground/background.
 
-        pixel   : (n,) int64 flat pixel index (ring * columns + column)
+        pixel   : (n,) int flat pixel index (ring * columns + column); < 0: the point has no pixel (it is
+                  neither learned nor foreground, and not counted)
         range_m : (n,) float32 range, metres
         Returns (foreground mask (n,) bool, or None while learning; changed: the scene moved this frame).
         """
         flat_bg = self._bg.reshape(-1)
+        margin = np.float32(self.margin_m)
         if not self.ready:
             _max_into(flat_bg, pixel, range_m)
             self.seen += 1
             if self.ready:
                 self._refresh_threshold()
             return None, False
-        fg = range_m < self._thr.reshape(-1)[pixel]
-        farther = range_m > flat_bg[pixel] + self.margin_m
-        n_far = int(np.count_nonzero(farther))
+        fg, farther, n_valid = _compare(pixel, range_m, self._thr.reshape(-1), flat_bg, margin)
         changed = False
-        if n_far > self.change_fraction * max(range_m.size, 1):
+        if farther.size > self.change_fraction * max(n_valid, 1):
             self._change_streak += 1
             changed = self._change_streak >= 2  # one odd frame is not a moved scene
         else:
             self._change_streak = 0
-            if n_far:
-                flat_bg[pixel[farther]] = range_m[farther]  # heal: the static surface is farther here
-                self._refresh_threshold()
+            if farther.size:  # heal: the static surface is farther here
+                _heal(self._bg, self._thr, pixel, range_m, farther, margin)
         return fg, changed
 
 
-def _max_into(flat: np.ndarray, index: np.ndarray, value: np.ndarray) -> None:
-    """flat[index] = max(flat[index], value) over repeated indices (unbuffered, in place)."""
-    np.maximum.at(flat, index, value)
+@njit(cache=True)
+def _max_into(flat, index, value):
+    """flat[index] = max(flat[index], value) over repeated indices, skipping index < 0 (in place)."""
+    for i in range(index.size):
+        k = index[i]
+        if k >= 0 and value[i] > flat[k]:
+            flat[k] = value[i]
+
+
+@njit(cache=True)
+def _compare(pixel, range_m, thr_flat, bg_flat, margin):
+    """fg = range_m < thr[pixel]; farther = range_m > bg[pixel] + margin (float32 sum), over the points
+    with a pixel. Returns (fg (n,) bool, indices of the farther points (k,) int64, points with a pixel)."""
+    n = pixel.size
+    fg = np.zeros(n, np.bool_)
+    farther = np.empty(n, np.int64)
+    n_far = 0
+    n_valid = 0
+    for i in range(n):
+        k = pixel[i]
+        if k < 0:
+            continue
+        n_valid += 1
+        r = range_m[i]
+        fg[i] = r < thr_flat[k]
+        if r > bg_flat[k] + margin:
+            farther[n_far] = i
+            n_far += 1
+    return fg, farther[:n_far], n_valid
+
+
+@njit(cache=True)
+def _heal(bg, thr, pixel, range_m, farther, margin):
+    """bg[pixel[farther]] = range_m[farther] (the last point of a pixel wins, as numpy's assignment), then
+    the threshold of every column next to a healed pixel, as _refresh_threshold computes it."""
+    columns = bg.shape[1]
+    bg_flat = bg.reshape(-1)
+    for j in farther:
+        bg_flat[pixel[j]] = range_m[j]
+    for j in farther:
+        r, c = divmod(pixel[j], columns)
+        for dc in (-1, 0, 1):
+            cc = (c + dc) % columns
+            nb = min(min(_seen(bg[r, cc]), _seen(bg[r, (cc - 1) % columns])), _seen(bg[r, (cc + 1) % columns]))
+            thr[r, cc] = nb - margin
+
+
+@njit(cache=True)
+def _seen(range_m):
+    """A pixel never hit while learning (-inf) counts as infinitely far: nothing is nearer than it."""
+    return range_m if np.isfinite(range_m) else np.float32(np.inf)

@@ -2,8 +2,9 @@
 cluster.
 
 Clustering: foreground points are binned into voxels of edge `voxel_m`; occupied voxels that touch (26
-neighbours, found by searchsorted on sorted voxel keys) are joined with scipy's connected_components. Points
-nearer than one voxel edge are always joined. No per-point Python loop.
+neighbours, found by binary search in the sorted voxel keys) are joined by union-find (a numba kernel),
+components numbered in the order of their first voxel, as scipy's connected_components numbers them. Points
+nearer than one voxel edge are always joined.
 
 The tracked point (the paper leaves it free). A roadside sensor sees a vehicle's near side and top; the
 visible-points centroid drifts sideways and up/down as the view changes (front face while approaching,
@@ -23,8 +24,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.sparse import coo_matrix
-from scipy.sparse.csgraph import connected_components
+from numba import njit
 
 _OFFSETS = np.array(
     [(dx, dy, dz) for dx in (-1, 0, 1) for dy in (-1, 0, 1) for dz in (-1, 0, 1) if (dx, dy, dz) > (0, 0, 0)]
@@ -46,27 +46,85 @@ def cluster_points(points: np.ndarray, voxel_m: float, axes: np.ndarray | None =
     if n == 0:
         return np.zeros(0, np.int64)
     if axes is not None:
+        coords = points @ axes.T.astype(np.float32)  # float32, divided by a float64 edge: float64 voxels
         size = np.array([along_voxel_m or voxel_m, voxel_m, voxel_m])
-        vox = np.floor((points @ axes.T.astype(np.float32)) / size).astype(np.int64)
     else:
-        vox = np.floor(points / voxel_m).astype(np.int64)
-    vox -= vox.min(axis=0) - 1  # ≥ 1, so a -1 offset never wraps
-    dims = vox.max(axis=0) + 2
-    key = (vox[:, 0] * dims[1] + vox[:, 1]) * dims[2] + vox[:, 2]
-    ukey, inverse = np.unique(key, return_inverse=True)
-    m = ukey.size
-    rows, cols = [np.arange(m)], [np.arange(m)]
-    for dx, dy, dz in _OFFSETS:
-        cand = ukey + (dx * dims[1] + dy) * dims[2] + dz
-        pos = np.searchsorted(ukey, cand)
-        pos[pos == m] = m - 1
-        hit = ukey[pos] == cand
-        rows.append(np.flatnonzero(hit))
-        cols.append(pos[hit])
-    r, c = np.concatenate(rows), np.concatenate(cols)
-    graph = coo_matrix((np.ones(r.size, np.int8), (r, c)), shape=(m, m)).tocsr()
-    _, vox_label = connected_components(graph, directed=False)
-    return vox_label[inverse.reshape(-1)].astype(np.int64)
+        coords = points
+        size = np.full(3, voxel_m, np.float32)  # a float32 array over a Python float divides in float32
+    key, dims = _voxel_keys(np.ascontiguousarray(coords), size)
+    offsets = (_OFFSETS[:, 0] * dims[1] + _OFFSETS[:, 1]) * dims[2] + _OFFSETS[:, 2]  # ascending, all > 0
+    return _components(key, np.argsort(key), offsets)
+
+
+@njit(cache=True)
+def _voxel_keys(coords, size):
+    """(key (n,) int64, dims (3,) int64): voxel key (vx * dims[1] + vy) * dims[2] + vz of each point, the
+    voxel indices shifted to start at 1 (a -1 neighbour offset never wraps), and the grid's extent + 2.
+    coords (n, 3) float, size (3,) voxel edges (the division is in their common dtype, as numpy's)."""
+    n = coords.shape[0]
+    vox = np.empty((n, 3), np.int64)
+    for i in range(n):
+        for a in range(3):
+            vox[i, a] = np.int64(np.floor(coords[i, a] / size[a]))
+    lo = vox[0].copy()
+    hi = vox[0].copy()
+    for i in range(n):
+        for a in range(3):
+            lo[a] = min(lo[a], vox[i, a])
+            hi[a] = max(hi[a], vox[i, a])
+    dims = hi - lo + 3
+    key = np.empty(n, np.int64)
+    for i in range(n):
+        key[i] = ((vox[i, 0] - lo[0] + 1) * dims[1] + vox[i, 1] - lo[1] + 1) * dims[2] + vox[i, 2] - lo[2] + 1
+    return key, dims
+
+
+@njit(cache=True)
+def _components(key, order, offsets):
+    """(n,) int64 component of each point: voxels (distinct keys) joined when their keys differ by one of
+    the forward neighbour offsets, components numbered by their lowest voxel key (scipy's order over the
+    sorted keys). key (n,) int64, order (n,) an argsort of key, offsets (13,) int64 ascending."""
+    n = key.size
+    ukey = np.empty(n, np.int64)
+    voxel = np.empty(n, np.int64)  # voxel (index into ukey) of each point
+    m = -1
+    for k in range(n):
+        i = order[k]
+        if m < 0 or key[i] != ukey[m]:
+            m += 1
+            ukey[m] = key[i]
+        voxel[i] = m
+    m += 1
+    parent = np.arange(m)
+    ahead = np.zeros(offsets.size, np.int64)  # per offset, the first voxel whose key may be ukey[i] + off
+    for i in range(m):
+        for o in range(offsets.size):
+            target = ukey[i] + offsets[o]
+            j = ahead[o]
+            while j < m and ukey[j] < target:  # targets grow with i: each pointer only moves forward
+                j += 1
+            ahead[o] = j
+            if j < m and ukey[j] == target:
+                a, b = _root(parent, i), _root(parent, j)
+                if a != b:
+                    parent[max(a, b)] = min(a, b)
+    label = np.full(m, -1, np.int64)
+    count = 0
+    for i in range(m):
+        r = _root(parent, i)
+        if label[r] < 0:
+            label[r] = count
+            count += 1
+        label[i] = label[r]
+    return label[voxel]
+
+
+@njit(cache=True)
+def _root(parent, i):
+    while parent[i] != i:
+        parent[i] = parent[parent[i]]  # path halving
+        i = parent[i]
+    return i
 
 
 @dataclass(frozen=True)
@@ -125,19 +183,17 @@ def describe_clusters(
     heading : optional callable, (m, 3) positions → (m, 3) unit in-plane travel directions there (the
     road model's tangent); without it every cluster is measured across u.
     """
-    keep = labels >= 0
-    if not np.any(keep):
+    order = _by_label(labels)  # the points with a label, by label (stable)
+    if order.size == 0:
         return Detections.empty()
-    p = points[keep].astype(np.float64)
-    lab = labels[keep]
-    order = np.argsort(lab, kind="stable")
-    p, lab, t = p[order], lab[order], t_rel[keep][order].astype(np.float64)
-    rg = None if ring is None else ring[keep][order]
+    p, lab, t = points[order].astype(np.float64), labels[order], t_rel[order].astype(np.float64)
+    rg = None if ring is None else ring[order]
     starts = np.flatnonzero(np.concatenate([[True], lab[1:] != lab[:-1]]))
     counts = np.diff(np.append(starts, lab.size))
     lo = np.minimum.reduceat(p, starts, axis=0)
     hi = np.maximum.reduceat(p, starts, axis=0)
-    height = p @ normal + d  # above the road plane
+    p_n = p @ normal
+    height = p_n + d  # above the road plane
     top = np.maximum.reduceat(height, starts)
     ok = (counts >= min_points) & (np.max(hi - lo, axis=1) <= max_extent_m) & (top >= min_height_m)
     if not np.any(ok):
@@ -147,12 +203,9 @@ def describe_clusters(
     t_mean = np.add.reduceat(t, starts) / counts
     on_plane = p - (height[:, None]) * normal  # each point dropped onto the road plane
     # bootstrap: horizontally nearest point
-    horiz = p - np.outer(p @ normal, normal)
+    horiz = p - np.outer(p_n, normal)
     rho = np.einsum("ij,ij->i", horiz, horiz)
-    rho_min = np.minimum.reduceat(rho, starts)
-    first_min = np.flatnonzero(rho == rho_min[seg])
-    _, pick = np.unique(seg[first_min], return_index=True)
-    nearest = on_plane[first_min[pick]]
+    nearest = on_plane[_first_argmin(rho, starts)]
     near_side = None
     if u is not None:
         # each cluster measured across its own travel direction where the road's shape is known (on a
@@ -168,13 +221,8 @@ def describe_clusters(
         # median of the points within side_band_m of it is not (side points spread evenly about it)
         sign = np.where(np.einsum("ij,ij->i", centroid, wc) >= 0.0, 1.0, -1.0)
         q = lat * sign[seg]
-        order_q = np.lexsort((q, seg))  # by cluster, then q ascending
-        q_sorted = q[order_q]
-        q_min = q_sorted[starts]
-        in_band = np.add.reduceat((q_sorted <= q_min[seg] + side_band_m).astype(np.int64), starts)
-        lo_mid = starts + (in_band - 1) // 2
-        hi_mid = starts + in_band // 2
-        lat_side = sign * 0.5 * (q_sorted[lo_mid] + q_sorted[hi_mid])
+        q_lo, q_hi = _band_middle(q, starts, side_band_m)
+        lat_side = sign * 0.5 * (q_lo + q_hi)
         near_side = -d * normal + along[:, None] * uc + lat_side[:, None] * wc
     if rg is None or n_rings < 2:
         truncated = np.zeros(starts.size, bool)
@@ -189,3 +237,59 @@ def describe_clusters(
         n_points=counts[sel].astype(np.int64),
         truncated=truncated[sel],
     )
+
+
+def _by_label(labels: np.ndarray) -> np.ndarray:
+    """(k,) int64 indices of the labels ≥ 0, sorted by label, stable (= argsort(kind="stable") of them)."""
+    top = int(labels.max(initial=-1))
+    if top > 4 * labels.size + 1024:  # sparse labels (an oracle's instance ids): a comparison sort
+        keep = np.flatnonzero(labels >= 0)
+        return keep[np.argsort(labels[keep], kind="stable")]
+    return _counting_sort(labels, top + 1)
+
+
+@njit(cache=True)
+def _counting_sort(labels, n_labels):
+    start = np.zeros(n_labels + 1, np.int64)
+    for lab in labels:
+        if lab >= 0:
+            start[lab + 1] += 1
+    for k in range(n_labels):
+        start[k + 1] += start[k]
+    order = np.empty(start[n_labels], np.int64)
+    for i in range(labels.size):
+        lab = labels[i]
+        if lab >= 0:
+            order[start[lab]] = i
+            start[lab] += 1
+    return order
+
+
+@njit(cache=True)
+def _first_argmin(values, starts):
+    """(m,) index of the first minimum of values within each segment [starts[k], starts[k+1])."""
+    m = starts.size
+    out = np.empty(m, np.int64)
+    for k in range(m):
+        end = starts[k + 1] if k + 1 < m else values.size
+        best = starts[k]
+        for i in range(starts[k] + 1, end):
+            if values[i] < values[best]:
+                best = i
+        out[k] = best
+    return out
+
+
+@njit(cache=True)
+def _band_middle(q, starts, band_m):
+    """Per segment [starts[k], starts[k+1]) of q: the two middle values (equal for an odd count) of the
+    values within band_m of the segment's minimum (q <= min + band_m), i.e. the median's two halves."""
+    m = starts.size
+    q_lo = np.empty(m)
+    q_hi = np.empty(m)
+    for k in range(m):
+        seg = q[starts[k]:starts[k + 1] if k + 1 < m else q.size]
+        near = np.sort(seg[seg <= seg.min() + band_m])
+        q_lo[k] = near[(near.size - 1) // 2]
+        q_hi[k] = near[near.size // 2]
+    return q_lo, q_hi

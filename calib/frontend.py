@@ -12,13 +12,14 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 
 from calib.api import Diagnostics, Scan
 from calib.background import RangeBackground
 from calib.detection import Detections, cluster_points, describe_clusters
 from calib.ground import GroundModel
 from calib.params import Wen2023Params
-from calib.rangeimage import BeamTable, ColumnModel, azimuth_rad, column_spacing_rad
+from calib.rangeimage import BeamTable, ColumnModel, azimuth_rad, column_spacing_rad, pixel_index
 from calib.tracking import FinishedTrack, Tracker
 
 _MIN_VEHICLE_HEIGHT_M = 0.4  # a cluster whose top is lower is road-surface noise, not a vehicle
@@ -89,25 +90,24 @@ class Frontend:
             )
         if self.params.oracle and scan.instance is None:
             raise ValueError("the oracle calibrator needs Scan.instance (vehicle index per point, -1 static)")
-        pts = pts.astype(np.float32, copy=False)
-        t = t.astype(np.float32, copy=False)
-        r2 = np.einsum("ij,ij->i", pts, pts)
+        pts = np.ascontiguousarray(pts, np.float32)
+        t = np.ascontiguousarray(t, np.float32)
         p = self.params
-        keep = np.isfinite(r2) & np.isfinite(t) & (r2 >= p.min_range_m**2) & (r2 <= p.max_range_m**2)
+        r2, keep, n_keep = _range_sq_kept(pts, t, np.float32(p.min_range_m**2), np.float32(p.max_range_m**2))
         ring = None if scan.ring is None else np.asarray(scan.ring)
         inst = None if scan.instance is None else np.asarray(scan.instance)
-        if not keep.all():
+        if n_keep < n:
             pts, t, r2 = pts[keep], t[keep], r2[keep]
             ring = None if ring is None else ring[keep]
             inst = None if inst is None else inst[keep]
-        return pts, t, stamp, ring, inst, np.sqrt(r2), n - pts.shape[0]
+        return pts, t, stamp, ring, inst, r2, n - pts.shape[0]
 
     # -- background -------------------------------------------------------------------------------------
     def _pixels(self, pts: np.ndarray, rng_m: np.ndarray, ring: np.ndarray | None):
-        """(flat pixel index (n,) int64, valid (n,) bool, ring (n,) int64) of each point in the range image."""
-        sin_el = pts[:, 2] / rng_m
-        az = azimuth_rad(pts[:, 0], pts[:, 1])
+        """(flat pixel index (n,) int64, -1 outside the image; ring (n,) int64) of each point."""
         if self._columns is None:  # first frame: learn the image geometry
+            sin_el = pts[:, 2] / rng_m
+            az = azimuth_rad(pts[:, 0], pts[:, 1])
             if ring is None:
                 self._beams = BeamTable(sin_el)
                 self._n_rings = self._beams.n_beams
@@ -120,12 +120,7 @@ class Frontend:
             p = self.params
             self._background = RangeBackground(self._n_rings, self._columns.columns, p.background_frames,
                                                p.background_margin_m, p.background_change_fraction)
-        rr = self._beams.ring(sin_el) if ring is None else ring.astype(np.int64)
-        valid = (rr >= 0) & (rr < self._n_rings)
-        if not valid.all():
-            rr = np.where(valid, rr, 0)
-        col = self._columns.column(az, rr)
-        return rr * self._columns.columns + col, valid, rr
+        return pixel_index(pts, rng_m, ring, self._beams, self._columns, self._n_rings)
 
     def mount_changed(self, ground_too: bool) -> None:
         """Drop live tracks (their data straddle the change) and relearn the background."""
@@ -149,7 +144,7 @@ class Frontend:
         frame) or None; gen : its generation, passed on to the tracks started now; heading : optional
         callable giving the travel direction at given positions (calib.detection.describe_clusters)."""
         p = self.params
-        pts, t_rel, stamp, ring, inst, rng_m, dropped = self._clean(scan)
+        pts, t_rel, stamp, ring, inst, r2, dropped = self._clean(scan)
         self._last_stamp = stamp
         self.dropped_total += dropped
         events: list[str] = []
@@ -167,12 +162,9 @@ class Frontend:
                 self._n_rings = max(self._n_rings, int(rings.max()) + 1)
             bg_ready = True
         elif n:
-            pixel, valid, rings = self._pixels(pts, rng_m, ring)
-            fg, scene_moved = self._background.classify(pixel[valid], rng_m[valid])
-            if fg is not None and not valid.all():
-                full = np.zeros(n, bool)
-                full[valid] = fg
-                fg = full
+            rng_m = np.sqrt(r2)
+            pixel, rings = self._pixels(pts, rng_m, ring)
+            fg, scene_moved = self._background.classify(pixel, rng_m)
             if scene_moved:
                 events.append(RELEARN)
                 self._background.relearn()
@@ -181,12 +173,11 @@ class Frontend:
             bg_ready = self._background.ready
         # 2. road plane, every few frames, on background points
         if n and (self.ground.normal is None or self._frame % p.ground_every_n_frames == 0 or RELEARN in events):
-            cand = pts if fg is None else pts[~fg]
-            near = np.einsum("ij,ij->i", cand, cand) <= p.ground_max_range_m**2
-            cand = cand[near]
-            if cand.shape[0] > p.ransac_points:
-                cand = cand[self.rng.choice(cand.shape[0], p.ransac_points, replace=False)]
-            ground_points = cand.astype(np.float64)
+            near = r2 <= p.ground_max_range_m**2
+            cand = np.flatnonzero(near if fg is None else near & ~fg)  # indices: a mask copy of ~10^5 rows is slow
+            if cand.size > p.ransac_points:
+                cand = cand[self.rng.choice(cand.size, p.ransac_points, replace=False)]
+            ground_points = np.take(pts, cand, axis=0).astype(np.float64)
             if self.ground.fit(ground_points):
                 jumped = True
                 self.mount_changed(ground_too=False)
@@ -197,13 +188,14 @@ class Frontend:
         normal = self.ground.normal
         fg_pts = np.zeros((0, 3), np.float32)
         if fg is not None and normal is not None:
-            fg_pts = pts[fg]
+            fg_idx = np.flatnonzero(fg)
+            fg_pts = np.take(pts, fg_idx, axis=0)
             if labels is None:
                 axes = None if u is None else np.vstack([u, np.cross(normal, u), normal])
                 labels = cluster_points(fg_pts, p.cluster_voxel_m, axes, p.cluster_along_voxel_m)
-            dets = describe_clusters(fg_pts, t_rel[fg], labels, normal, self.ground.d, u,
+            dets = describe_clusters(fg_pts, t_rel[fg_idx], labels, normal, self.ground.d, u,
                                      p.cluster_min_points, p.cluster_max_extent_m, _MIN_VEHICLE_HEIGHT_M,
-                                     None if rings is None else rings[fg], self._n_rings, p.side_band_m,
+                                     None if rings is None else rings[fg_idx], self._n_rings, p.side_band_m,
                                      heading if u is not None else None)
         # 4. tracking
         finished = self.tracker.step(dets, stamp, u, gen) if fg is not None else []
@@ -233,3 +225,22 @@ class Frontend:
             n_clusters=int(fr.n_clusters),
             background_ready=bool(fr.background_ready),
         )
+
+
+@njit(cache=True)
+def _range_sq_kept(points, time, min_r2, max_r2):
+    """r2 = |p|² in float32 (the x² + y² + z² order of numpy's einsum), keep = finite point and time within
+    [min_r2, max_r2] (float32 bounds, as numpy compares a float32 array with a Python float).
+    points (n, 3) float32, time (n,) float32 → (r2 (n,) float32, keep (n,) bool, kept count)."""
+    n = points.shape[0]
+    r2 = np.empty(n, np.float32)
+    keep = np.empty(n, np.bool_)
+    kept = 0
+    for i in range(n):
+        x, y, z = points[i, 0], points[i, 1], points[i, 2]
+        v = x * x + y * y + z * z
+        r2[i] = v
+        k = np.isfinite(v) and np.isfinite(time[i]) and v >= min_r2 and v <= max_r2
+        keep[i] = k
+        kept += k
+    return r2, keep, kept

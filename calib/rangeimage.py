@@ -9,6 +9,7 @@ does not change (noise acts along the ray).
 from __future__ import annotations
 
 import numpy as np
+from numba import njit
 
 _TWO_PI = 2.0 * np.pi
 
@@ -82,3 +83,50 @@ class ColumnModel:
         c = np.rint((az - self.phase[ring]) * (1.0 / self.step)).astype(np.int32)
         c %= self.columns
         return c
+
+
+def pixel_index(points: np.ndarray, range_m: np.ndarray, ring: np.ndarray | None, beams: BeamTable | None,
+                columns: ColumnModel, n_rings: int) -> tuple[np.ndarray, np.ndarray]:
+    """The range-image pixel of every point, in one pass (a numba kernel) after numpy's arctan2.
+
+    points : (n, 3) float32 sensor frame, metres; range_m : (n,) float32 their norms; ring : (n,) int beam
+    index, or None to find the beams from the elevations with `beams`.
+    Returns (pixel (n,) int64 flat index ring * columns + column, -1 for a beam outside [0, n_rings);
+    ring (n,) int64, 0 where outside). Bit-identical to BeamTable.ring, azimuth_rad and ColumnModel.column.
+    """
+    # numpy's float32 arctan2 (SIMD, not libm's): the kernel keeps its values, so columns do not move
+    az_raw = np.arctan2(points[:, 1], points[:, 0])
+    lut = beams._lut if ring is None else np.zeros(0, np.int32)
+    given = np.zeros(0, np.int64) if ring is None else ring
+    return _pixel_kernel(points, range_m, az_raw, given, lut, columns.phase, np.float32(1.0 / columns.step),
+                         columns.columns, n_rings)
+
+
+@njit(cache=True)
+def _pixel_kernel(points, range_m, az_raw, ring, lut, phase, inv_step, columns, n_rings):
+    n = points.shape[0]
+    pixel = np.empty(n, np.int64)
+    rings = np.empty(n, np.int64)
+    two_pi = np.float32(_TWO_PI)
+    for i in range(n):
+        if ring.size:
+            rr = np.int64(ring[i])
+        else:  # BeamTable.ring: ((sin_el + 1) * 2^15).astype(int32), clipped to the table
+            v = (points[i, 2] / range_m[i] + np.float32(1.0)) * np.float32(32768.0)
+            # NaN, inf and negatives: numpy's cast gives 0 or INT_MIN, clipped to 0
+            k = min(np.int64(v), 65535) if v >= 0.0 and v < 2147483648.0 else 0
+            rr = np.int64(lut[k])
+        if rr < 0 or rr >= n_rings:
+            pixel[i] = -1
+            rings[i] = 0
+            continue
+        a = az_raw[i]
+        a = a + (two_pi if a < 0 else np.float32(0.0))  # azimuth_rad: [0, 2π]
+        c = np.int64(np.int32(np.rint((a - phase[rr]) * inv_step)))
+        while c < 0:  # c % columns without an integer division: c is within a column of [0, columns)
+            c += columns
+        while c >= columns:
+            c -= columns
+        pixel[i] = rr * columns + c
+        rings[i] = rr
+    return pixel, rings

@@ -1,6 +1,8 @@
-"""Multi-vehicle tracking: one filterpy KalmanFilter (constant velocity, 3-D) per track, Mahalanobis gating,
+"""Multi-vehicle tracking: one Kalman filter (constant velocity, 3-D) per track, Mahalanobis gating,
 Hungarian assignment (scipy linear_sum_assignment), birth and death, and an RTS smoother over a finished
-track (the paper's KF-smoothed trajectory).
+track (the paper's KF-smoothed trajectory). The filter is filterpy's, in its functional form
+(filterpy.kalman.predict / update / rts_smoother): the same arithmetic as its KalmanFilter class without
+the class's per-call bookkeeping (copies of every prior and posterior), which cost as much as the maths.
 
 Each detection carries its own time (the mean firing time of its points within the revolution), and
 every prediction goes to that time: a vehicle seen early in a sweep and one seen late are each compared
@@ -14,7 +16,7 @@ from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
-from filterpy.kalman import KalmanFilter
+from filterpy.kalman import predict, rts_smoother, update
 from scipy.optimize import linear_sum_assignment
 
 from calib.detection import Detections
@@ -84,19 +86,17 @@ class Track:
         self.id = track_id
         self.mode = mode
         self.gen = gen
-        self.kf = KalmanFilter(dim_x=6, dim_z=3)
-        self.kf.x = np.concatenate([z, np.zeros(3)])
-        self.kf.P = np.diag([params.meas_sigma_m**2] * 3 + [params.init_speed_sigma_mps**2] * 3)
+        self.x = np.concatenate([z, np.zeros(3)])  # (6,) state [p, v], sensor frame, m and m/s
+        self.P = np.diag([params.meas_sigma_m**2] * 3 + [params.init_speed_sigma_mps**2] * 3)  # (6, 6)
         if u is not None:  # vehicles move along the road: a wide speed prior along u only
             along = np.outer(u, u)
-            self.kf.P[3:, 3:] = params.init_speed_sigma_mps**2 * along + _CROSS_SPEED_VAR * (np.eye(3) - along)
-        self.kf.H = _H.copy()
-        self.kf.R = np.eye(3) * params.meas_sigma_m**2
+            self.P[3:, 3:] = params.init_speed_sigma_mps**2 * along + _CROSS_SPEED_VAR * (np.eye(3) - along)
+        self.R = np.eye(3) * params.meas_sigma_m**2  # (3, 3) measurement noise, m²
         self.t = t
         self.hits = 1
         self.misses = 0
         self.params = params
-        self.P0 = self.kf.P.copy()
+        self.P0 = self.P.copy()
         n = params.max_track_steps
         self.zs: deque = deque([np.asarray(z, float).copy()], maxlen=n)  # measurements (bounded)
         self.ts: deque = deque([t], maxlen=n)
@@ -104,9 +104,8 @@ class Track:
 
     def update(self, z: np.ndarray, t: float, accel_var: float, truncated: bool = False) -> None:
         dt = max(t - self.t, 0.0)
-        F, Q = cv_F(dt), cv_Q(dt, accel_var)
-        self.kf.predict(F=F, Q=Q)
-        self.kf.update(z)
+        x, P = predict(self.x, self.P, cv_F(dt), cv_Q(dt, accel_var))
+        self.x, self.P = update(x, P, z, self.R, _H)
         self.t = t
         self.hits += 1
         self.misses = 0
@@ -124,20 +123,17 @@ class Track:
         keep = near_side_inliers(zs)
         zs, ts = zs[keep], ts[keep]
         accel_var = self.params.accel_sigma_mps2**2
-        kf = KalmanFilter(dim_x=6, dim_z=3)
-        kf.x = np.concatenate([zs[0], np.zeros(3)])
-        kf.P, kf.H, kf.R = self.P0.copy(), _H.copy(), self.kf.R.copy()
         n = zs.shape[0]
         Xs, Ps = np.empty((n, 6)), np.empty((n, 6, 6))
-        Fs, Qs = np.empty((n, 6, 6)), np.empty((n, 6, 6))
-        Xs[0], Ps[0], Fs[0], Qs[0] = kf.x, kf.P, np.eye(6), np.zeros((6, 6))
+        Fs, Qs = np.empty((n - 1, 6, 6)), np.empty((n - 1, 6, 6))  # Fs[k]: from measurement k to k + 1
+        x, P = np.concatenate([zs[0], np.zeros(3)]), self.P0
+        Xs[0], Ps[0] = x, P
         for k in range(1, n):
             dt = max(ts[k] - ts[k - 1], 0.0)
-            Fs[k], Qs[k] = cv_F(dt), cv_Q(dt, accel_var)
-            kf.predict(F=Fs[k], Q=Qs[k])
-            kf.update(zs[k])
-            Xs[k], Ps[k] = kf.x, kf.P
-        xs, _, _, _ = kf.rts_smoother(Xs, Ps, Fs, Qs)
+            Fs[k - 1], Qs[k - 1] = cv_F(dt), cv_Q(dt, accel_var)
+            x, P = update(*predict(x, P, Fs[k - 1], Qs[k - 1]), zs[k], self.R, _H)
+            Xs[k], Ps[k] = x, P
+        xs, _, _, _ = rts_smoother(Xs, Ps, Fs, Qs)
         return FinishedTrack(self.id, xs[:, :3], xs[:, 3:], ts, self.mode, self.gen)
 
 
@@ -194,8 +190,8 @@ class Tracker:
         # cost: squared Mahalanobis distance of each track's own tracked point to each detection
         cost = np.full((len(self.tracks), m), _BIG)
         if m and self.tracks:
-            X = np.array([trk.kf.x for trk in self.tracks])
-            P = np.array([trk.kf.P for trk in self.tracks])
+            X = np.array([trk.x for trk in self.tracks])
+            P = np.array([trk.P for trk in self.tracks])
             t_last = np.array([trk.t for trk in self.tracks])
             side = np.array([trk.mode == "near_side" and dets.near_side is not None for trk in self.tracks])
             Z = np.where(side[:, None, None], (dets.near_side if dets.near_side is not None
@@ -237,4 +233,4 @@ class Tracker:
         live = [t for t in self.tracks if t.hits >= self.p.min_hits]
         if not live:
             return np.zeros(0, np.int64), np.zeros((0, 3))
-        return np.array([t.id for t in live], np.int64), np.array([t.kf.x[:3] for t in live])
+        return np.array([t.id for t in live], np.int64), np.array([t.x[:3] for t in live])

@@ -78,3 +78,31 @@ def test_a_moved_mount_relearns_the_background_and_then_sees_vehicles_again(cali
     assert max(e.diagnostics.n_foreground for e in r.estimates[17:]) > 30
     n = r.final.diagnostics.ground_normal
     assert np.degrees(np.arccos(min(1.0, float(n @ r.R_true[-1][2])))) < 0.01
+
+
+def test_classify_kernels_match_numpy():
+    """Foreground, heal and the healed thresholds are what the numpy expressions give (float32 margins,
+    the last point of a pixel wins), and points without a pixel (-1) are neither."""
+    road = SyntheticRoad((0.0, 0.0, 0.0), beams=32, columns=COLS, range_noise_m=0.03,
+                         rng=np.random.default_rng(1))
+    parked = [Vehicle(x0_m=12.0, y_m=7.5, speed_mps=0.0)]
+    bg = RangeBackground(road.beams, COLS, 3, 0.3, 0.05)
+    for k in range(3):
+        bg.classify(*_pix(road.frame(0.1 * k, parked)))
+    pixel, range_m = _pix(road.frame(1.0, [Vehicle(x0_m=-20.0, y_m=4.0, speed_mps=0.0)]))
+    range_m = range_m.astype(np.float32)
+    pixel[::50] = -1
+    flat_bg, thr = bg._bg.reshape(-1).copy(), bg._thr.copy()
+    ok = pixel >= 0
+    want_fg = np.zeros(pixel.size, bool)
+    want_fg[ok] = range_m[ok] < thr.reshape(-1)[pixel[ok]]
+    farther = ok & (range_m > np.where(ok, flat_bg[np.maximum(pixel, 0)], 0) + np.float32(0.3))
+    assert 0 < farther.sum() < 0.05 * ok.sum()  # the parked car left: a heal, not a moved scene
+    flat_bg[pixel[farther]] = range_m[farther]
+    bgi = np.where(np.isfinite(flat_bg), flat_bg, np.inf).reshape(bg.shape)
+    want_thr = np.minimum(np.minimum(bgi, np.roll(bgi, 1, axis=1)), np.roll(bgi, -1, axis=1)) - 0.3
+    fg, changed = bg.classify(pixel, range_m)
+    assert not changed
+    np.testing.assert_array_equal(fg, want_fg)
+    np.testing.assert_array_equal(bg._bg.reshape(-1), flat_bg)
+    np.testing.assert_array_equal(bg._thr, want_thr)

@@ -77,3 +77,68 @@ def test_clusters_touching_the_first_or_last_beam_are_truncated():
     det = describe_clusters(pts, np.zeros(len(pts), np.float32), labels, UP, D_ROAD, None, 5, 30.0, 0.4,
                             ring, 32)
     assert det.truncated.tolist() == [True, False]
+
+
+def _components_reference(points, voxel_m, axes=None, along_voxel_m=None):
+    """The numpy + scipy clustering the kernels replaced: voxel keys, 13 forward neighbours by
+    searchsorted, scipy's connected_components."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    from calib.detection import _OFFSETS
+
+    if axes is not None:
+        size = np.array([along_voxel_m or voxel_m, voxel_m, voxel_m])
+        vox = np.floor((points @ axes.T.astype(np.float32)) / size).astype(np.int64)
+    else:
+        vox = np.floor(points / voxel_m).astype(np.int64)
+    vox -= vox.min(axis=0) - 1
+    dims = vox.max(axis=0) + 2
+    key = (vox[:, 0] * dims[1] + vox[:, 1]) * dims[2] + vox[:, 2]
+    ukey, inverse = np.unique(key, return_inverse=True)
+    m = ukey.size
+    rows, cols = [np.arange(m)], [np.arange(m)]
+    for dx, dy, dz in _OFFSETS:
+        cand = ukey + (dx * dims[1] + dy) * dims[2] + dz
+        pos = np.minimum(np.searchsorted(ukey, cand), m - 1)
+        hit = ukey[pos] == cand
+        rows.append(np.flatnonzero(hit))
+        cols.append(pos[hit])
+    r, c = np.concatenate(rows), np.concatenate(cols)
+    graph = coo_matrix((np.ones(r.size, np.int8), (r, c)), shape=(m, m)).tocsr()
+    return connected_components(graph, directed=False)[1][inverse.reshape(-1)]
+
+
+def test_clustering_kernel_gives_scipys_labels():
+    """Same labels, same numbering, as numpy + scipy on blobs, chains and scattered points (road-aligned
+    voxels and cubes; a voxel edge that float32 division rounds differently from float64)."""
+    rng = np.random.default_rng(4)
+    u = np.array([np.cos(0.3), np.sin(0.3), 0.0])
+    axes = np.vstack([u, np.cross(UP, u), UP])
+    for trial in range(20):
+        blobs = [rng.normal(rng.uniform(-60, 60, 3), rng.uniform(0.2, 2.0), (int(rng.integers(1, 300)), 3))
+                 for _ in range(int(rng.integers(1, 12)))]
+        pts = np.vstack(blobs + [rng.uniform(-80, 80, (int(rng.integers(0, 200)), 3))]).astype(np.float32)
+        pts = pts[rng.permutation(len(pts))]
+        for args in ((0.6,), (0.7,), (0.6, axes, 2.5)):
+            np.testing.assert_array_equal(cluster_points(pts, *args), _components_reference(pts, *args))
+
+
+def test_label_order_and_band_middle_match_numpy():
+    from calib.detection import _band_middle, _by_label
+
+    rng = np.random.default_rng(5)
+    for top in (3, 50, 10**7):  # dense labels (counting sort) and sparse ones (an oracle's instance ids)
+        labels = rng.integers(-1, top, 5000)
+        keep = np.flatnonzero(labels >= 0)
+        np.testing.assert_array_equal(_by_label(labels), keep[np.argsort(labels[keep], kind="stable")])
+    counts = rng.integers(1, 60, 40)
+    starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    seg = np.repeat(np.arange(counts.size), counts)
+    q = np.round(rng.normal(0, 0.2, seg.size), 2)  # ties at 1 cm
+    for band in (0.0, 0.15, 0.5):
+        q_sorted = q[np.lexsort((q, seg))]
+        in_band = np.add.reduceat((q_sorted <= q_sorted[starts][seg] + band).astype(np.int64), starts)
+        lo, hi = _band_middle(q, starts, band)
+        np.testing.assert_array_equal(lo, q_sorted[starts + (in_band - 1) // 2])
+        np.testing.assert_array_equal(hi, q_sorted[starts + in_band // 2])

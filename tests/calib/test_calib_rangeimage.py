@@ -47,3 +47,27 @@ def test_columns_recovered_with_per_beam_azimuth_offsets_and_dropouts():
     shift = (got - col) % columns  # a ring's phase may absorb whole columns: a constant shift per ring
     for r in range(rings):
         assert np.unique(shift[ring == r]).size == 1
+
+
+def test_pixel_kernel_matches_the_numpy_steps():
+    """pixel_index is BeamTable.ring, azimuth_rad and ColumnModel.column fused, bit for bit, with and
+    without a ring index (rings outside the image get pixel -1)."""
+    from calib.rangeimage import pixel_index
+
+    road = SyntheticRoad((4.0, 10.0, 6.0), beams=48, columns=512, range_noise_m=0.03)
+    s = road.frame(0.0, [])
+    pts = s.points
+    rng_m = np.sqrt(np.einsum("ij,ij->i", pts, pts))
+    sin_el = pts[:, 2] / rng_m
+    az = azimuth_rad(pts[:, 0], pts[:, 1])
+    beams = BeamTable(sin_el)
+    cm = ColumnModel(512, 48)
+    cm.learn(az, s.ring.astype(np.int64))
+    for ring in (None, s.ring, np.where(s.ring == 7, 48, s.ring).astype(np.int16)):
+        rr = beams.ring(sin_el).astype(np.int64) if ring is None else ring.astype(np.int64)
+        valid = rr < 48
+        rr = np.where(valid, rr, 0)
+        want = np.where(valid, rr * 512 + cm.column(az, rr), -1)
+        pixel, rings = pixel_index(pts, rng_m, ring, beams, cm, 48)
+        np.testing.assert_array_equal(pixel, want)
+        np.testing.assert_array_equal(rings, rr)

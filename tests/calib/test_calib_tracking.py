@@ -113,9 +113,9 @@ def test_tracker_filter_is_filterpys_with_process_noise():
         t_prev = t
     (trk,) = tr.tracks
     assert trk.hits == 12
-    np.testing.assert_allclose(trk.kf.x, ref.x, rtol=1e-9, atol=1e-9)
-    np.testing.assert_allclose(trk.kf.P, ref.P, rtol=1e-9, atol=1e-12)
-    assert trk.kf.x[3] == pytest.approx(24.0 + 0.8 * 1.1, abs=1.0)  # about the true speed at the end
+    np.testing.assert_allclose(trk.x, ref.x, rtol=1e-9, atol=1e-9)
+    np.testing.assert_allclose(trk.P, ref.P, rtol=1e-9, atol=1e-12)
+    assert trk.x[3] == pytest.approx(24.0 + 0.8 * 1.1, abs=1.0)  # about the true speed at the end
 
 
 def test_cv_process_noise_composes_over_split_intervals():
