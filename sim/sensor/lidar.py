@@ -9,12 +9,16 @@ Truth: the sensor's axes in the world are R_world_sensor = R_world_road @ R_road
 sensor frame is range × beam direction (sensor frame); with noise off it is exact.
 
 Per frame (the fast path, DESIGN.md):
-1. static background: cast once per sensor pose and cached (recast when R_road_sensor changes);
+1. static background: cast once per sensor pose and cached (recast when R_road_sensor changes), with
+   what a frame without vehicles returns (valid rays, labels, intensity);
 2. vehicles: poses at each time slice of `cfg.motion_slice_s` (0: per column), interpolated between the
-   two SUMO snapshots; for each vehicle only the rays inside its bounding sphere's angular footprint are
-   moved into its template frame and cast with tfar = the background hit; the nearest hit wins;
+   two SUMO snapshots; for each vehicle only the rays inside its bounding sphere's angular footprint that
+   meet its box before the background are moved into its template frame and cast with tfar = the
+   background hit; the nearest hit wins;
 3. sensor effects from the one generator: range limits, Gaussian range noise, beam angle jitter, dropout,
    intensity, rain (sim/sensor/weather.py).
+The per-ray passes of 2 and 3 are fused numba kernels (sim/sensor/kernels.py); with threads > 1 the range
+noise is drawn on a pool thread while the vehicles are cast. Frames are bit-identical for any thread count.
 """
 
 from __future__ import annotations
@@ -26,6 +30,7 @@ import trimesh
 
 from sim.config import SensorConfig
 from sim.frames import R_world_vehicle, forward_world
+from sim.sensor import kernels
 from sim.sensor.catalogue import SensorSpec, check_sensor_config
 from sim.sensor.raycast import ParallelCaster, SceneCaster, VehicleCaster
 from sim.sensor.weather import rain
@@ -202,13 +207,59 @@ def _unit(az: np.ndarray, el: np.ndarray) -> np.ndarray:
 
 @dataclass(frozen=True, eq=False)
 class _Background:
-    """The static background cast for one sensor pose (all arrays per ray, length N)."""
+    """The static background cast for one sensor pose (all arrays per ray, length N): what a frame without
+    vehicles returns, before noise."""
 
     key: bytes
-    dirs_local: np.ndarray  # (N, 3) float32, unit ray directions in the local frame
     t_m: np.ndarray  # (N,) float32, nearest static hit (inf: none within max range)
     label: np.ndarray  # (N,) uint8
-    cos_inc: np.ndarray  # (N,) float32, |cos| of the incidence angle
+    intensity: np.ndarray  # (N,) float32, in [0, 1]
+    valid: np.ndarray  # (N,) bool, t_m within [min_range_m, max_range_m]: a return
+    n_valid: int
+
+
+@dataclass(frozen=True, eq=False)
+class _Pairs:
+    """A frame's (slice, vehicle) pairs that may matter (P of them), ordered by template, each with the
+    vehicle's pose at its slice's time.
+
+    slice, vehicle : (P,) int64; sphere_s : (P, 3) float64, bounding-sphere centre, sensor frame, metres;
+    radius_m : (P,) float64; M_tpl_sensor : (P, 9) float32, row-major sensor → template-frame matrix
+    (S⁻¹Rᵀ R_local_sensor); origin_tpl : (P, 3) float32, the sensor in the template frame; box_lo, box_hi :
+    (P, 3) float64, the template's bounding box (template frame) grown over rounding; inv_scale : (P, 3)
+    float64, vehicle → template scale; keys : the template names; bounds : (K + 1,) int64, pairs
+    bounds[i]:bounds[i + 1] use template keys[i].
+    """
+
+    slice: np.ndarray
+    vehicle: np.ndarray
+    sphere_s: np.ndarray
+    radius_m: np.ndarray
+    M_tpl_sensor: np.ndarray
+    origin_tpl: np.ndarray
+    box_lo: np.ndarray
+    box_hi: np.ndarray
+    inv_scale: np.ndarray
+    keys: list[str]
+    bounds: np.ndarray
+
+    def beyond_m(self, range_m: float) -> bool:
+        """Whether every pair's bounding sphere lies farther than range_m from the sensor."""
+        return bool(np.all(np.linalg.norm(self.sphere_s, axis=1) - self.radius_m * (1.0 + 1e-6) - 1e-4 > range_m))
+
+
+@dataclass(frozen=True, eq=False)
+class _VehicleRays:
+    """A frame's vehicle candidate rays in their templates' frames (sim/sensor/kernels.template_rays), in
+    pair order: ray (m,) int64, pair (m,) int64, o_tpl, d_tpl (m, 3) float32, tfar_m (m,) float32;
+    rays bounds[i]:bounds[i + 1] go to template keys[i]."""
+
+    ray: np.ndarray
+    pair: np.ndarray
+    o_tpl: np.ndarray
+    d_tpl: np.ndarray
+    tfar_m: np.ndarray
+    bounds: np.ndarray
 
 
 class Lidar:
@@ -264,6 +315,7 @@ class Lidar:
         self.static = SceneCaster(scene, self.origin_world)
         self.vehicles = VehicleCaster(templates)
         self._background: _Background | None = None
+        self._slot_of_ray = np.full(C * B, -1, np.int32)  # scratch of kernels.nearest_hits, −1 between frames
 
     # -- 1. background --------------------------------------------------------------------------------
     def ray_directions_local(self, R_road_sensor: np.ndarray) -> np.ndarray:
@@ -275,13 +327,17 @@ class Lidar:
         key = R_local_sensor.tobytes()
         if self._background is not None and self._background.key == key:
             return self._background
+        spec = self.spec
         dirs_local = (self.dirs_sensor @ R_local_sensor.T).astype(np.float32)
         origins = np.zeros_like(dirs_local)
-        hits = self.static.cast(self.caster, origins, dirs_local, self.spec.max_range_m)
+        hits = self.static.cast(self.caster, origins, dirs_local, spec.max_range_m)
         hit = hits.prim >= 0
         label = np.zeros(len(hits.prim), np.uint8)
         label[hit] = self.static.face_label[hits.prim[hit]]
-        self._background = _Background(key, dirs_local, hits.t_m, label, _cos_incidence(hits.normal, dirs_local))
+        valid = (hits.t_m >= spec.min_range_m) & (hits.t_m <= spec.max_range_m)
+        self._background = _Background(key, hits.t_m, label,
+                                       _intensity(label, _cos_incidence(hits.normal, dirs_local), hits.t_m),
+                                       valid, int(np.count_nonzero(valid)))
         return self._background
 
     # -- 2. vehicles ----------------------------------------------------------------------------------
@@ -326,70 +382,21 @@ class Lidar:
         centre_col = (-np.arctan2(q[:, 1], q[:, 0]) + self._off_mid) * per_rad
         return centre_col, np.where(full, float(C), (half_w + self._off_half) * per_rad + 1.0)
 
-    def _candidate_rays(self, s_idx: np.ndarray, centre_s: np.ndarray, radius_m: np.ndarray
-                        ) -> tuple[np.ndarray, np.ndarray]:
-        """The rays of slices s_idx (P,) inside the cone each pair's bounding sphere (centre centre_s (P, 3),
-        sensor frame, radius_m (P,)) subtends from the sensor: exact for the sphere, so conservative.
-
-        Returns ray (m,) int64 and pair (m,) int64, the index into s_idx of each ray; grouped by pair.
-        """
-        C, B = self.columns, self.beams
-        per_rad = C / (2.0 * np.pi)
-        radius = radius_m * (1.0 + 1e-6) + 1e-4  # margin over rounding
-        dist = np.linalg.norm(centre_s, axis=1)
-        inside = dist <= radius
-        sin_a = np.where(inside, 1.0, radius / np.maximum(dist, 1e-12))
-        alpha = np.arcsin(np.clip(sin_a, 0.0, 1.0))
-        el_q = np.arcsin(np.clip(centre_s[:, 2] / np.maximum(dist, 1e-12), -1.0, 1.0))
-        az_q = np.arctan2(centre_s[:, 1], centre_s[:, 0])
-        full = inside | (np.abs(el_q) + alpha >= np.pi / 2 - 1e-9)
-        # 1. rings within α in elevation (the great-circle distance is at least the elevation difference)
-        ring_lo = np.where(inside, 0, np.searchsorted(self._el_sorted, el_q - alpha, side="left"))
-        ring_hi = np.where(inside, B - 1, np.searchsorted(self._el_sorted, el_q + alpha, side="right") - 1)
-        # 2. per (pair, ring): the cone's exact azimuth half-width at the ring's elevation,
-        #    cos Δθ ≥ (cos α − sin el sin el_q) / (cos el cos el_q)
-        n_rings = np.maximum(ring_hi - ring_lo + 1, 0)
-        pr = np.repeat(np.arange(len(s_idx)), n_rings)
-        ring = np.arange(len(pr)) - np.repeat(np.cumsum(n_rings) - n_rings, n_rings) + ring_lo[pr]
-        el_b, eq, a = self._el_sorted[ring], el_q[pr], alpha[pr]
-        with np.errstate(divide="ignore", invalid="ignore"):
-            cos_dt = (np.cos(a) - np.sin(el_b) * np.sin(eq)) / (np.cos(el_b) * np.cos(eq))
-        half = np.where(full[pr] | (cos_dt <= -1.0), C, np.arccos(np.clip(cos_dt, -1.0, 1.0)) * per_rad + 1e-3)
-        centre = (-az_q[pr] + self._off[ring]) * per_rad
-        lo_s, hi_s = self.slice_col_lo[s_idx[pr]], self.slice_col_hi[s_idx[pr]]
-        centre = centre + C * np.round(((lo_s + hi_s) / 2.0 - centre) / C)  # the copy nearest the slice
-        wide = half >= C / 2.0 - (hi_s - lo_s)
-        lo = np.where(wide, lo_s, np.maximum(lo_s, np.ceil(centre - half))).astype(np.int64)
-        hi = np.where(wide, hi_s, np.minimum(hi_s, np.floor(centre + half))).astype(np.int64)
-        n_cols = np.maximum(hi - lo + 1, 0)
-        # 3. the rays: columns lo..hi of each (pair, ring)
-        trip = np.repeat(np.arange(len(lo)), n_cols)
-        col = np.arange(len(trip)) - np.repeat(np.cumsum(n_cols) - n_cols, n_cols) + lo[trip]
-        return col * B + ring[trip], pr[trip]
-
-    def _cast_vehicles(self, track: VehicleTrack, stamp_s: float, R_local_sensor: np.ndarray,
-                       bg: _Background) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """Nearest vehicle hits that are nearer than the background.
-
-        Returns ray (w,) int64, t_m (w,) float32, vehicle index (w,) int64, cos_inc (w,) float32.
-        """
-        empty = (np.zeros(0, np.int64), np.zeros(0, np.float32), np.zeros(0, np.int64), np.zeros(0, np.float32))
+    def _vehicle_pairs(self, track: VehicleTrack, stamp_s: float, R_local_sensor: np.ndarray) -> _Pairs:
+        """The (slice, vehicle) pairs that may matter, ordered by template so that each template's rays are
+        one contiguous run, and each pair's pose at its slice's time (local frame, float64 first)."""
         V = len(track)
-        if V == 0:
-            return empty
         states_like = VehicleStates(0.0, track.ids, track.vtype, track.vclass, np.zeros((V, 3)), np.zeros(V),
                                     np.zeros(V), np.zeros(V), track.dims_m[:, 0], track.dims_m[:, 1],
                                     track.dims_m[:, 2])
-        keys = template_keys(self.templates, states_like)
+        keys = template_keys(self.templates, states_like) if V else np.zeros(0, str)
         key_names, key_of_v = np.unique(keys.astype(str), return_inverse=True)
         # per-axis scale template → vehicle dimensions (as sim.world.vehicles.vehicle_scales, from cached bounds)
-        lo_t = np.array([self.vehicles.box_lo[k] for k in key_names])[key_of_v]
-        hi_t = np.array([self.vehicles.box_hi[k] for k in key_names])[key_of_v]
+        lo_t = np.array([self.vehicles.box_lo[k] for k in key_names]).reshape(-1, 3)[key_of_v]
+        hi_t = np.array([self.vehicles.box_hi[k] for k in key_names]).reshape(-1, 3)[key_of_v]
         scale = track.dims_m / (hi_t - lo_t)
         lo, hi = lo_t * scale, hi_t * scale
         box_centre_v, radius = (lo + hi) / 2.0, np.linalg.norm(hi - lo, axis=1) / 2.0
-        # (slice, vehicle) pairs that may matter, ordered by template so that each template's rays are
-        # one contiguous run; then each pair's pose at its slice's time (local frame, float64 first)
         s_idx, v_idx = self._active_pairs(track, stamp_s, box_centre_v, radius, R_local_sensor)
         order = np.argsort(key_of_v[v_idx], kind="stable")
         s_idx, v_idx = s_idx[order], v_idx[order]
@@ -397,38 +404,26 @@ class Lidar:
         roll = track.roll_of(stamp_s + self.slice_time_s[s_idx], v_idx)
         centre_l = centre_w - self.origin_world
         sphere_s = (centre_l + _rotate(heading, slope, box_centre_v[v_idx], roll)) @ R_local_sensor
-        ray, pair = self._candidate_rays(s_idx, sphere_s, radius[v_idx])
-        if len(ray) == 0:
-            return empty
         # rays into template frames, per pair: o' = S⁻¹Rᵀ(0 − c), d' = S⁻¹Rᵀ R_local_sensor d_sensor
         inv_s = 1.0 / scale[v_idx]  # (P, 3)
         R_vw = np.swapaxes(R_world_vehicle(heading, slope, roll), 1, 2)  # (P, 3, 3) world → vehicle
-        M = ((R_vw @ R_local_sensor) * inv_s[:, :, None]).astype(np.float32).reshape(-1, 9)  # sensor → tpl
-        o_p = ((R_vw @ -centre_l[:, :, None])[:, :, 0] * inv_s).astype(np.float32)  # (P, 3)
-        Mr, d_s = M.take(pair, axis=0), self.dirs_sensor32.take(ray, axis=0)
-        d_t = np.empty((len(ray), 3), np.float32)
-        for i in range(3):
-            d_t[:, i] = Mr[:, 3 * i] * d_s[:, 0] + Mr[:, 3 * i + 1] * d_s[:, 1] + Mr[:, 3 * i + 2] * d_s[:, 2]
-        o_t = o_p.take(pair, axis=0)
-        tfar = np.minimum(bg.t_m[ray], np.float32(self.spec.max_range_m))
-        bounds = np.searchsorted(key_of_v[v_idx[pair]], np.arange(len(key_names) + 1))  # runs per template
-        runs = [slice(bounds[k], bounds[k + 1]) for k in range(len(key_names))]
-        hits = self.vehicles.cast_many(self.caster, [(name, o_t[r], d_t[r], tfar[r])
-                                                     for name, r in zip(key_names, runs, strict=True)])
-        t_hit = np.concatenate([h.t_m for h in hits])
-        normal = np.concatenate([h.normal for h in hits])
-        hit = np.flatnonzero(np.isfinite(t_hit))
-        ray, t_hit, pair = ray[hit], t_hit[hit], pair[hit]
-        # nearest vehicle per ray (cones of different vehicles overlap)
-        order = np.argsort((ray << 32) | t_hit.view(np.uint32).astype(np.int64))  # by ray, then t (t ≥ 0)
-        first = np.ones(len(order), dtype=bool)
-        first[1:] = ray[order][1:] != ray[order][:-1]
-        win = order[first]
-        # incidence: n ∝ R S⁻¹ Ng and d = R S d' in the local frame → |cos| = |Ng·d'| / |S⁻¹ Ng|
-        ng, d_w = normal[hit[win]], d_t[hit[win]]
-        den = np.linalg.norm(ng * inv_s[pair[win]], axis=1)
-        cos_inc = np.where(den > 0, np.abs(np.sum(ng * d_w, axis=1)) / np.maximum(den, 1e-30), 0.0)
-        return ray[win], t_hit[win], v_idx[pair[win]], cos_inc.astype(np.float32)
+        M = ((R_vw @ R_local_sensor) * inv_s[:, :, None]).astype(np.float32).reshape(-1, 9)
+        o_p = ((R_vw @ -centre_l[:, :, None])[:, :, 0] * inv_s).astype(np.float32).reshape(-1, 3)
+        margin = 1e-3 * (hi_t - lo_t)[v_idx] + 1e-4  # the box of the template's vertices, grown over rounding
+        bounds = np.searchsorted(key_of_v[v_idx], np.arange(len(key_names) + 1))
+        return _Pairs(s_idx, v_idx, sphere_s.reshape(-1, 3), radius[v_idx], M, o_p, lo_t[v_idx] - margin,
+                      hi_t[v_idx] + margin, inv_s, list(key_names), bounds)
+
+    def _template_rays(self, pairs: _Pairs, bg: _Background) -> _VehicleRays:
+        """The rays inside each pair's cone (kernels.cone_spans) that meet its template's box before the
+        background, moved into the template's frame (kernels.template_rays)."""
+        spans = kernels.cone_spans(pairs.slice, pairs.sphere_s, pairs.radius_m, self._el_sorted,
+                                   np.sin(self._el_sorted), np.cos(self._el_sorted), self._off, self.slice_col_lo,
+                                   self.slice_col_hi, self.columns)
+        ray, pair, o_tpl, d_tpl, tfar = kernels.template_rays(
+            *spans, self.beams, pairs.M_tpl_sensor, pairs.origin_tpl, pairs.box_lo, pairs.box_hi,
+            self.dirs_sensor32, bg.t_m, np.float32(self.spec.max_range_m))
+        return _VehicleRays(ray, pair, o_tpl, d_tpl, tfar, np.searchsorted(pair, pairs.bounds))
 
     # -- 3. the frame ---------------------------------------------------------------------------------
     def scan(self, stamp_s: float, R_road_sensor: np.ndarray, states_t0: VehicleStates,
@@ -439,40 +434,40 @@ class Lidar:
         R_local_sensor = self.R_world_road @ np.asarray(R_road_sensor, dtype=np.float64)
         bg = self._static_background(R_local_sensor)
         track = VehicleTrack.between(states_t0, states_t1)
-        v_ray, v_t, v_idx, v_cos = self._cast_vehicles(track, stamp_s, R_local_sensor, bg)
-
-        # nearest surface per ray: background, overwritten where a vehicle is nearer
-        t_m = bg.t_m.copy()
-        t_m[v_ray] = v_t
-        valid = (t_m >= spec.min_range_m) & (t_m <= spec.max_range_m)
-        idx = np.flatnonzero(valid)
-        is_vehicle = np.zeros(len(t_m), dtype=bool)
-        is_vehicle[v_ray] = True
-        instance_all = np.full(len(t_m), -1, np.int32)
-        instance_all[v_ray] = v_idx
-        cos_all = bg.cos_inc.copy()
-        cos_all[v_ray] = v_cos
-        label = np.where(is_vehicle[idx], np.uint8(LABEL_VEHICLE), bg.label[idx]).astype(np.uint8)
-        r_true = t_m[idx]
-
-        # sensor effects, drawn in a fixed order from the one generator
-        r = r_true
-        if cfg.range_noise_m > 0:
-            r = np.maximum(r + np.float32(cfg.range_noise_m) * rng.standard_normal(len(idx), dtype=np.float32),
-                           0.0).astype(np.float32)
+        pairs = self._vehicle_pairs(track, stamp_s, R_local_sensor)
+        # range noise, one standard normal per return in firing order; where no vehicle comes within the
+        # minimum range every static return stays, so the first bg.n_valid draws run on a pool thread while
+        # the vehicle rays are made and cast (two fills draw what one fill draws)
+        noise = np.empty(len(bg.t_m) if cfg.range_noise_m > 0 else 0, np.float32)  # n ≤ N; pages touched: n
+        n_early = bg.n_valid if len(noise) and pairs.beyond_m(spec.min_range_m) else 0
+        early = self.caster.submit(rng.standard_normal, out=noise[:n_early], dtype=np.float32) if n_early else None
+        vr = self._template_rays(pairs, bg)
+        hits = self.vehicles.cast_segments(self.caster, pairs.keys, vr.bounds, vr.o_tpl, vr.d_tpl, vr.tfar_m)
+        min_r, max_r = np.float32(spec.min_range_m), np.float32(spec.max_range_m)
+        try:
+            # nearest surface per ray: the background unless a vehicle is nearer; then the sensor effects,
+            # drawn in a fixed order from the one generator
+            kernels.nearest_hits(vr.ray, hits.t_m, self._slot_of_ray)
+            n = kernels.count_returns(vr.ray, hits.t_m, self._slot_of_ray, bg.valid, bg.n_valid, min_r, max_r)
+            if early is not None:
+                early.result()
+            if len(noise):
+                rng.standard_normal(out=noise[n_early:n], dtype=np.float32)
+            ray, r, points, time_s, ring, intensity, label, instance = kernels.frame_returns(
+                n, bg.t_m, bg.label, bg.intensity, self._slot_of_ray, hits.t_m, vr.pair, hits.normal, vr.d_tpl,
+                pairs.vehicle.astype(np.int32), pairs.inv_scale, np.uint8(LABEL_VEHICLE),
+                REFLECTIVITY[LABEL_VEHICLE], self.dirs_sensor32, self.ray_time_s, self.ray_ring, min_r, max_r,
+                noise[:n], np.float32(cfg.range_noise_m), np.float32(INTENSITY_REF_RANGE_M),
+                cfg.angle_jitter_deg > 0)
+        finally:
+            kernels.clear_slots(vr.ray, self._slot_of_ray)
         if cfg.angle_jitter_deg > 0:
             # the reported direction deviates from the true ray (encoder/calibration noise); cast unchanged
             sigma = np.radians(cfg.angle_jitter_deg)
-            el = self.el_rad[idx] + sigma * rng.standard_normal(len(idx))
-            az = self.az_rad[idx] + sigma * rng.standard_normal(len(idx)) / np.cos(self.el_rad[idx])
-            dirs = _unit(az, el).astype(np.float32)
-        else:
-            dirs = self.dirs_sensor32.take(idx, axis=0)  # take: ~4x faster than row indexing
-        keep = rng.random(len(idx), dtype=np.float32) >= cfg.dropout if cfg.dropout > 0 else None
-        fall = (INTENSITY_REF_RANGE_M / np.maximum(r_true, INTENSITY_REF_RANGE_M)) ** 2
-        intensity = np.clip(REFLECTIVITY[label] * cos_all[idx] * fall, 0.0, 1.0).astype(np.float32)
-        points = (r[:, None] * dirs).astype(np.float32)
-        time_s, ring, instance = self.ray_time_s[idx], self.ray_ring[idx], instance_all[idx]
+            el = self.el_rad[ray] + sigma * rng.standard_normal(n)
+            az = self.az_rad[ray] + sigma * rng.standard_normal(n) / np.cos(self.el_rad[ray])
+            points = (r[:, None] * _unit(az, el).astype(np.float32)).astype(np.float32)
+        keep = rng.random(n, dtype=np.float32) >= cfg.dropout if cfg.dropout > 0 else None
         if cfg.rain_rate_mm_h > 0:  # sim/sensor/weather.py: returns lost with range, near returns from drops
             wet, near, points = rain(points, cfg.rain_rate_mm_h, spec.max_range_m, rng)
             label = np.where(near, np.uint8(LABEL_NONE), label)
@@ -497,6 +492,13 @@ def _rotate(heading_rad: np.ndarray, slope_rad: np.ndarray, v: np.ndarray, roll_
     x, y, z = v[:, 0], cr * v[:, 1] - sr * v[:, 2], sr * v[:, 1] + cr * v[:, 2]  # Rx(roll) first
     # R's columns: forward (ch cs, sh cs, ss), left (−sh, ch, 0), up (−ch ss, −sh ss, cs)
     return np.stack([ch * cs * x - sh * y - ch * ss * z, sh * cs * x + ch * y - sh * ss * z, ss * x + cs * z], axis=1)
+
+
+def _intensity(label: np.ndarray, cos_inc: np.ndarray, r_true_m: np.ndarray) -> np.ndarray:
+    """(n,) float32 in [0, 1]: reflectivity × |cos incidence| × (R_REF / max(r, R_REF))², all float32
+    (sim/sensor/kernels.py repeats it for vehicle returns)."""
+    fall = (INTENSITY_REF_RANGE_M / np.maximum(r_true_m, INTENSITY_REF_RANGE_M)) ** 2
+    return np.clip(REFLECTIVITY[label] * cos_inc * fall, 0.0, 1.0).astype(np.float32)
 
 
 def _cos_incidence(normal: np.ndarray, dirs: np.ndarray) -> np.ndarray:

@@ -12,8 +12,10 @@ copies). A ray that misses keeps its tfar and reports geomID −1.
 
 from __future__ import annotations
 
-from concurrent.futures import ThreadPoolExecutor
+from collections.abc import Callable, Sequence
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import trimesh
@@ -52,62 +54,88 @@ def _embree_scene(vertices: np.ndarray, faces: np.ndarray) -> rtcs.EmbreeScene |
 
 
 class ParallelCaster:
-    """Casts batches on `threads` threads (embreex releases the GIL), in ≥ 8 chunks for load balance."""
+    """Casts batches on `threads` threads, the calling one and a pool of threads − 1 (embreex releases the
+    GIL), in ≥ 8 chunks for load balance; the pool also runs other GIL-free work beside a cast (`submit`)."""
 
     def __init__(self, threads: int = 1):
         self.threads = max(int(threads), 1)
-        self._pool = ThreadPoolExecutor(self.threads) if self.threads > 1 else None
+        self._pool = ThreadPoolExecutor(self.threads - 1) if self.threads > 1 else None
+
+    def submit(self, fn: Callable[..., Any], *args: Any, **kwargs: Any) -> Future:
+        """fn(*args, **kwargs) on a pool thread; on the calling thread, done on return, without a pool."""
+        if self._pool is not None:
+            return self._pool.submit(fn, *args, **kwargs)
+        done: Future = Future()
+        done.set_result(fn(*args, **kwargs))
+        return done
 
     def run(self, scene: rtcs.EmbreeScene | None, origins: np.ndarray, dirs: np.ndarray,
             tfar_m: np.ndarray | float) -> Hits:
         """Cast n rays; origins, dirs : (n, 3) float32 (dirs unit length); tfar_m : (n,) or scalar, metres."""
-        return self.run_many([(scene, origins, dirs, tfar_m)])[0]
+        return self.run_segments([scene], np.array([0, len(origins)]), origins, dirs, tfar_m)
 
-    def run_many(self, batches: list[tuple[rtcs.EmbreeScene | None, np.ndarray, np.ndarray, np.ndarray | float]]
-                 ) -> list[Hits]:
-        """Cast several batches (scene, origins, dirs, tfar_m) together: the work is cut into chunks of
-        similar size over all batches (≥ 8 for a full frame on 2 threads), so small batches share threads."""
-        prepared = []
-        for scene, origins, dirs, tfar_m in batches:
-            n = len(origins)
-            tfar = np.empty(n, np.float32)
-            tfar[:] = tfar_m  # our own copy: Embree writes into it
-            prepared.append((scene, np.ascontiguousarray(origins, dtype=np.float32),
-                             np.ascontiguousarray(dirs, dtype=np.float32), tfar))
-        total = sum(len(p[1]) for p in prepared if p[0] is not None)
+    def run_segments(self, scenes: Sequence[rtcs.EmbreeScene | None], bounds: np.ndarray, origins: np.ndarray,
+                     dirs: np.ndarray, tfar_m: np.ndarray | float) -> Hits:
+        """Cast rays bounds[i]:bounds[i + 1] on scenes[i] (None: nothing to hit), one Hits for all n rays.
+        origins, dirs : (n, 3) float32; tfar_m : (n,) or scalar, metres. The work is cut into chunks of
+        similar size over all segments (≥ 8 for a full frame on 2 threads), each written in place."""
+        n = len(origins)
+        origins = np.ascontiguousarray(origins, dtype=np.float32)
+        dirs = np.ascontiguousarray(dirs, dtype=np.float32)
+        tfar = np.empty(n, np.float32)
+        tfar[:] = tfar_m  # our own copy: Embree writes into it
+        hits = Hits(np.full(n, np.inf, np.float32), np.full(n, -1, np.int32), np.zeros((n, 3), np.float32))
+        bounds = np.asarray(bounds, dtype=np.int64)
+        pieces = [(sc, int(bounds[i]), int(bounds[i + 1])) for i, sc in enumerate(scenes)
+                  if sc is not None and bounds[i + 1] > bounds[i]]
+        total = sum(z - a for _, a, z in pieces)
         n_chunks = 1 if self._pool is None else int(np.clip(total // _MIN_CHUNK_RAYS, 1, max(8, 4 * self.threads)))
-        step = max(-(-total // n_chunks), 1)
-        tasks = []  # (batch, start, stop)
-        for b, (scene, origins, _, _) in enumerate(prepared):
-            if scene is not None:
-                tasks += [(b, a, min(a + step, len(origins))) for a in range(0, len(origins), step)]
+        tasks = _chunks(pieces, -(-total // n_chunks) if total else 1)
 
-        def cast(task: tuple[int, int, int]) -> dict:
-            b, a, z = task
-            scene, origins, dirs, tfar = prepared[b]
-            return scene.run(origins[a:z], dirs[a:z], dists=tfar[a:z], output=1)
+        def cast(task: list[tuple[rtcs.EmbreeScene, int, int]]) -> None:
+            for scene, a, z in task:
+                r = scene.run(origins[a:z], dirs[a:z], dists=tfar[a:z], output=1)
+                hit = r["geomID"] >= 0
+                hits.t_m[a:z][hit] = r["tfar"][hit]
+                hits.prim[a:z][hit] = r["primID"][hit]
+                hits.normal[a:z] = r["Ng"]
 
-        results = list(self._pool.map(cast, tasks)) if self._pool is not None and len(tasks) > 1 else \
-            [cast(t) for t in tasks]
-        out = []
-        for b, (scene, origins, _, _) in enumerate(prepared):
-            parts = [r for t, r in zip(tasks, results, strict=True) if t[0] == b]
-            n = len(origins)
-            if not parts:
-                out.append(Hits(np.full(n, np.inf, np.float32), np.full(n, -1, np.int32),
-                                np.zeros((n, 3), np.float32)))
-                continue
-            geom = np.concatenate([p["geomID"] for p in parts])
-            hit = geom >= 0
-            t = np.where(hit, np.concatenate([p["tfar"] for p in parts]), np.float32(np.inf)).astype(np.float32)
-            prim = np.where(hit, np.concatenate([p["primID"] for p in parts]), -1).astype(np.int32)
-            out.append(Hits(t, prim, np.concatenate([p["Ng"] for p in parts])))
-        return out
+        # the calling thread and the pool's take chunks from one iterator (atomic under the GIL): a pool
+        # thread busy with other work (`submit`) leaves its share to the others instead of holding it up
+        queue = iter(tasks)
+
+        def drain() -> None:
+            for task in queue:
+                cast(task)
+
+        helpers = [self._pool.submit(drain) for _ in range(min(self.threads - 1, len(tasks) - 1))] \
+            if self._pool is not None else []
+        drain()
+        for helper in helpers:
+            helper.result()
+        return hits
 
     def close(self) -> None:
         if self._pool is not None:
             self._pool.shutdown(wait=True)
             self._pool = None
+
+
+def _chunks(pieces: list[tuple[Any, int, int]], step: int) -> list[list[tuple[Any, int, int]]]:
+    """Cut (scene, start, stop) pieces into chunks of `step` rays (the last one shorter), a chunk running
+    across piece boundaries, so that every chunk is about equally long."""
+    chunks: list[list[tuple[Any, int, int]]] = [[]]
+    room = step
+    for scene, a, z in pieces:
+        while a < z:
+            if room == 0:
+                chunks.append([])
+                room = step
+            b = min(z, a + room)
+            chunks[-1].append((scene, a, b))
+            room -= b - a
+            a = b
+    return [c for c in chunks if c]
 
 
 class SceneCaster:
@@ -147,10 +175,10 @@ class VehicleCaster:
         """Rays in template `key`'s frame (dirs need not be unit: t is the caller's ray parameter)."""
         return caster.run(self._scenes[key], origins_tpl, dirs_tpl, tfar_m)
 
-    def cast_many(self, caster: ParallelCaster, batches: list[tuple[str, np.ndarray, np.ndarray, np.ndarray]]
-                  ) -> list[Hits]:
-        """Several (key, origins_tpl, dirs_tpl, tfar_m) batches, cast together on the caster's threads."""
-        return caster.run_many([(self._scenes[k], o, d, t) for k, o, d, t in batches])
+    def cast_segments(self, caster: ParallelCaster, keys: Sequence[str], bounds: np.ndarray, origins_tpl: np.ndarray,
+                      dirs_tpl: np.ndarray, tfar_m: np.ndarray) -> Hits:
+        """Rays bounds[i]:bounds[i + 1] in template keys[i]'s frame, cast together on the caster's threads."""
+        return caster.run_segments([self._scenes[k] for k in keys], bounds, origins_tpl, dirs_tpl, tfar_m)
 
 
 def reference_cast(triangles: np.ndarray, origins: np.ndarray, dirs: np.ndarray,
