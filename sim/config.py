@@ -157,6 +157,8 @@ class CalibratorConfig:
     name: str = "centreline"
     # the loop records a frame whose update raises and goes on; this many in a row stop the run (exit 1)
     max_consecutive_failures: int = num(10, 1, 1000000)
+    # where the calibrator works: a thread of the loop's process, or its own process (sim.loop.calibproc)
+    runs_in: Literal["thread", "process"] = "thread"
     params: dict = field(default_factory=dict)  # the calibrator's own keys, checked by the calibrator
 
 

@@ -16,7 +16,7 @@ import sys
 import threading
 import time
 from collections.abc import Sequence
-from concurrent.futures import Future, ThreadPoolExecutor
+from concurrent.futures import Future
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -204,25 +204,32 @@ class _Frame:
     R_true: np.ndarray
     true_rpy: tuple[float, float, float]
     scan: Any  # sim.sensor.lidar.LidarFrame
-    estimate: Future | None  # of sim.loop.faults.Outcome (set by the feed that calibrates it)
+    estimate: Future | None  # of sim.loop.faults.Outcome, or the process stage's handle (set by the feed)
     faults: tuple[str, ...] = ()  # fault kinds active in the frame
 
 
+def calibrator_stage(scenario: Scenario):
+    """The run's calibrator on a thread or in its own process (calibrator.runs_in; sim.loop.calibproc)."""
+    from calib import make_calibrator
+    from sim.loop.calibproc import ProcessStage, ThreadStage
+
+    # the one seed reaches the calibrator too (its RANSAC draws), unless the scenario sets calibrator.seed
+    name, params = scenario.calibrator.name, {"seed": scenario.seed, **scenario.calibrator.params}
+    if scenario.calibrator.runs_in == "process":
+        return ProcessStage(name, params)
+    return ThreadStage(lambda: make_calibrator(name, **params))
+
+
 class _Feed:
-    """One calibrator fed by the run's frames, into its own run folder: it calibrates on its own thread, one
-    frame behind the scan (deliveries stay in frame order), then scores and records the finished frames
-    (metrics rows, positioning, the recording, exported frames)."""
+    """One calibrator fed by the run's frames, into its own run folder: it calibrates one frame behind the
+    scan, on its own thread or process (deliveries stay in frame order), then scores and records the
+    finished frames (metrics rows, positioning, the recording, exported frames)."""
 
     def __init__(self, scenario: Scenario, out: Path, world: World, progress: Progress | None,
-                 stream_url: str | None = None) -> None:
-        from calib import make_calibrator
-        from sim.loop.faults import CalibratorFeeder
-
+                 stream_url: str | None = None, stage=None) -> None:
         self.scenario, self.out, self.world, self.bar = scenario, out, world, progress
-        # the one seed reaches the calibrator too (its RANSAC draws), unless the scenario sets calibrator.seed
-        self.feeder = CalibratorFeeder(lambda: make_calibrator(scenario.calibrator.name,
-                                                               **{"seed": scenario.seed, **scenario.calibrator.params}))
-        self.oracle = self.feeder.calibrator.oracle  # the oracle (ablation) mode alone gets true instance labels
+        self.stage = stage if stage is not None else calibrator_stage(scenario)
+        self.oracle = self.stage.oracle  # the oracle (ablation) mode alone gets true instance labels
         out.mkdir(parents=True, exist_ok=True)
         (out / "scenario.toml").write_text(to_toml(with_absolute_paths(scenario)), encoding="utf-8")
         self.recorder = (RerunRecorder(out / "recording.rrd" if scenario.output.rrd else None,
@@ -241,7 +248,6 @@ class _Feed:
         self.max_in_view = 0
         self.calibrate_s = 0.0
         self.failure = ""  # set once the calibrator failed max_consecutive_failures frames in a row
-        self.pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="calibrator")
         self.pending: _Frame | None = None
 
     def calibrate(self, frame: _Frame, delivery, clock: StageClock) -> None:
@@ -250,7 +256,7 @@ class _Feed:
         if not self.oracle:
             delivery = dataclasses.replace(delivery, scans=tuple(dataclasses.replace(s, instance=None)
                                                                  for s in delivery.scans))
-        frame = dataclasses.replace(frame, estimate=self.pool.submit(self.feeder.feed, delivery))
+        frame = dataclasses.replace(frame, estimate=self.stage.submit(delivery))
         self.flush(clock)
         self.pending = frame
 
@@ -300,7 +306,7 @@ class _Feed:
                             + (f"  err {row['err_deg']:.3f} deg" if row["err_deg"] is not None else ""))
 
     def close(self) -> None:
-        self.pool.shutdown(wait=True, cancel_futures=True)
+        self.stage.close()
         self.metrics.close()
         self.recorder.close()
 
@@ -315,13 +321,19 @@ def _run(targets: Sequence[tuple[Scenario, Path | None]], progress: bool, stop: 
     # the rate sets the frame count; scenario.toml names the values
     targets = [(with_native_sensor(s), out_dir) for s, out_dir in targets]
     scenario = targets[0][0]  # the simulation they share
-    rng = seeds(scenario.seed)
-    world = build_world(scenario, rng)
-    frame_period_s = 1.0 / scenario.sensor.rate_hz
-    n_frames = math.floor(scenario.duration_s * scenario.sensor.rate_hz + 1e-9)
-    bar = Progress(n_frames, progress)
-    feeds = [_Feed(s, run_dir(s, out_dir), world, *((bar, stream_url) if i == 0 else (None, None)))
-             for i, (s, out_dir) in enumerate(targets)]
+    stages = [calibrator_stage(s) for s, _ in targets]  # a calibrator process starts while the world is built
+    try:
+        rng = seeds(scenario.seed)
+        world = build_world(scenario, rng)
+        frame_period_s = 1.0 / scenario.sensor.rate_hz
+        n_frames = math.floor(scenario.duration_s * scenario.sensor.rate_hz + 1e-9)
+        bar = Progress(n_frames, progress)
+        feeds = [_Feed(s, run_dir(s, out_dir), world, *((bar, stream_url) if i == 0 else (None, None)), stage)
+                 for i, ((s, out_dir), stage) in enumerate(zip(targets, stages))]
+    except BaseException:
+        for stage in stages:
+            stage.close()
+        raise
     build_s = time.perf_counter() - t_build
 
     faults = FaultInjector(scenario.events, frame_period_s, rng["faults"])
@@ -379,7 +391,7 @@ def _run(targets: Sequence[tuple[Scenario, Path | None]], progress: bool, stop: 
         for feed in feeds:
             complete = finished and not feed.failure
             summary = _summary(feed.scenario, feed, clock, build_s, complete=complete, oracle=feed.oracle)
-            summary["faults"] = fault_summary(feed.scenario, feed.rows, faults, feed.feeder, feed.failure)
+            summary["faults"] = fault_summary(feed.scenario, feed.rows, faults, feed.stage, feed.failure)
             (feed.out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n", encoding="utf-8")
             results.append(RunResult(out_dir=feed.out, frames=len(feed.rows),
                                      interrupted=not complete and not feed.failure, summary=summary,

@@ -1,0 +1,248 @@
+"""Where a run's calibrator works: on a thread of the loop's process, or in a worker process of its own.
+
+Both take a frame's delivery (sim.loop.faults.Delivery) with `submit` and give its Outcome back with
+`result()`, in submission order, so the loop is the same either way (metrics byte-identical: the worker
+runs the same CalibratorFeeder on the same bytes). The thread shares the GIL with SUMO, the scan and the
+recorder; the process does not, at the price of handing the scans over: they are copied into shared memory
+(one block per frame in flight, grown when a scan does not fit), only their layout goes through the pipe,
+and the Outcome comes back pickled.
+
+A calibrator exception is caught by the feeder and recorded per frame, wherever it runs. A worker that
+dies (killed, crashed) makes every later frame fail with that reason, so the loop's
+calibrator.max_consecutive_failures stops the feed as it would for a failing calibrator. The worker
+ignores Ctrl-C and SIGTERM (the loop decides when to stop, and flushes) and ends when the loop closes the
+stage or the pipe breaks (the loop died); `close` waits for it, then terminates it. It is spawned, not
+forked (the loop's process holds SUMO, Embree and rerun threads), so a script that runs the loop in this
+mode needs the `if __name__ == "__main__":` guard, as for any spawned process.
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import signal
+from collections import deque
+from collections.abc import Callable
+from concurrent.futures import Future, ThreadPoolExecutor
+from dataclasses import dataclass
+from multiprocessing import shared_memory
+
+import numpy as np
+
+from calib.api import Scan
+from sim.loop.faults import CalibratorFeeder, Delivery, Outcome
+
+_FIELDS = ("points", "time", "ring", "instance")  # the Scan's arrays, in block order
+_ALIGN = 64  # bytes: each array starts on a cache line
+
+
+class ThreadStage:
+    """The calibrator on one thread of this process, one frame behind the scan."""
+
+    def __init__(self, make: Callable[[], object]) -> None:
+        self.feeder = CalibratorFeeder(make)
+        self.oracle = bool(self.feeder.calibrator.oracle)
+        self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="calibrator")
+
+    @property
+    def failures(self) -> int:
+        return self.feeder.failures
+
+    def submit(self, delivery: Delivery) -> Future:
+        return self._pool.submit(self.feeder.feed, delivery)
+
+    def close(self) -> None:
+        self._pool.shutdown(wait=True, cancel_futures=True)
+
+
+@dataclass(frozen=True)
+class _Spec:
+    """What the worker needs to make the calibrator (picklable: a name and keyword parameters)."""
+
+    name: str
+    params: dict
+
+
+def _make(spec: _Spec):
+    from calib import make_calibrator
+
+    return make_calibrator(spec.name, **spec.params)
+
+
+class ProcessStage:
+    """The calibrator in a worker process; scans in shared memory, outcomes back in submission order."""
+
+    def __init__(self, name: str, params: dict) -> None:
+        self._spec = _Spec(name, dict(params))
+        ctx = mp.get_context("spawn")  # never fork a process that holds SUMO, Embree and rerun threads
+        self._conn, child = ctx.Pipe()
+        self._proc = ctx.Process(target=_worker, args=(child, self._spec), name="roadcal-calibrator", daemon=True)
+        self._proc.start()
+        child.close()
+        self._blocks: list[shared_memory.SharedMemory | None] = [None, None]  # frame k uses block k % 2
+        self._sent = 0
+        self._waiting: deque[_Handle] = deque()
+        self._dead = ""  # why the worker is gone, once it is
+        self.failures = 0
+        self._in_a_row = 0
+        self._last = None
+        self._oracle: bool | None = None  # known once the worker has made its calibrator
+
+    @property
+    def oracle(self) -> bool:
+        """The calibrator's oracle flag; waits for the worker to have started (it starts in the
+        background: the loop builds its world meanwhile)."""
+        if self._oracle is None:
+            reply = self._receive()
+            if reply is None:
+                raise RuntimeError(f"the calibrator process did not start: {self._dead}")
+            kind, value = reply
+            if kind == "error":  # make_calibrator failed there (preflight normally catches it first)
+                self.close()
+                raise value
+            self._oracle, self._last = value
+        return self._oracle
+
+    def submit(self, delivery: Delivery) -> _Handle:
+        self.oracle  # noqa: B018 (the start handshake comes first on the pipe)
+        while len(self._waiting) >= 2:  # block k % 2 is free once frame k - 2 is answered
+            self._waiting.popleft().outcome = self._next_outcome()
+        handle = _Handle(self)
+        self._waiting.append(handle)
+        if not self._dead:
+            slot = self._sent % 2
+            layout = self._pack(slot, delivery.scans)
+            names = tuple(b.name for b in self._blocks if b is not None)
+            try:
+                self._conn.send(("feed", self._blocks[slot].name if layout else "", names, layout,
+                                 delivery.restart))
+            except (BrokenPipeError, ConnectionError, EOFError, OSError) as exc:
+                self._died(exc)
+        self._sent += 1
+        return handle
+
+    def _pack(self, slot: int, scans: tuple[Scan, ...]) -> list:
+        """Copy the scans' arrays into block `slot`; returns per scan (stamp, [(field, dtype, shape,
+        offset) for each array it has])."""
+        arrays = [[(f, np.ascontiguousarray(getattr(s, f))) for f in _FIELDS if getattr(s, f) is not None]
+                  for s in scans]
+        layout, offset = [], 0
+        for scan, fields in zip(scans, arrays):
+            entry = []
+            for f, a in fields:
+                entry.append((f, a.dtype.str, a.shape, offset))
+                offset += -(-a.nbytes // _ALIGN) * _ALIGN
+            layout.append((float(scan.stamp), entry))
+        if not scans:
+            return layout
+        block = self._blocks[slot]
+        if block is None or block.size < offset:
+            if block is not None:
+                block.close()
+                block.unlink()
+            block = self._blocks[slot] = shared_memory.SharedMemory(create=True, size=max(offset, 1) * 5 // 4)
+        for fields, (_, entry) in zip(arrays, layout):
+            for (_, a), (_, dtype, shape, off) in zip(fields, entry):
+                np.ndarray(shape, dtype, buffer=block.buf, offset=off)[...] = a
+        return layout
+
+    def _receive(self):
+        if self._dead:
+            return None
+        try:
+            return self._conn.recv()
+        except (EOFError, ConnectionError, OSError) as exc:
+            self._died(exc)
+            return None
+
+    def _died(self, exc: BaseException) -> None:
+        self._proc.join(timeout=1.0)
+        code = self._proc.exitcode
+        self._dead = (f"the calibrator process exited (code {code})" if code is not None
+                      else f"the calibrator process stopped answering ({type(exc).__name__})")
+
+    def _next_outcome(self) -> Outcome:
+        """The outcome of the oldest frame still waiting (the worker answers in order)."""
+        reply = self._receive()
+        if reply is not None:
+            outcome = reply
+        else:  # gone: the frame fails like a calibrator exception, the last estimate stands
+            outcome = Outcome(self._last, 0.0, self._dead, self._in_a_row + 1)
+        self._last = outcome.estimate
+        self._in_a_row = outcome.failures_in_a_row
+        self.failures += bool(outcome.error)
+        return outcome
+
+    def _resolve(self, handle: _Handle) -> None:
+        while handle.outcome is None and self._waiting:
+            self._waiting.popleft().outcome = self._next_outcome()
+        if handle.outcome is None:  # closed before it was answered
+            handle.outcome = Outcome(self._last, 0.0, "the calibrator process was closed", self._in_a_row + 1)
+
+    def close(self) -> None:
+        """Stop the worker (it finishes the frame in hand), then free the shared memory."""
+        self._waiting.clear()
+        if self._proc.is_alive():
+            try:
+                self._conn.send(("stop",))
+            except (BrokenPipeError, ConnectionError, OSError):
+                pass
+            self._proc.join(timeout=10.0)
+        if self._proc.is_alive():
+            self._proc.terminate()
+            self._proc.join(timeout=5.0)
+        self._conn.close()
+        for i, block in enumerate(self._blocks):
+            if block is not None:
+                block.close()
+                block.unlink()
+                self._blocks[i] = None
+
+
+class _Handle:
+    """A submitted frame's outcome, as a Future's result()."""
+
+    def __init__(self, stage: ProcessStage) -> None:
+        self._stage = stage
+        self.outcome: Outcome | None = None
+
+    def result(self) -> Outcome:
+        self._stage._resolve(self)
+        return self.outcome
+
+
+def _worker(conn, spec: _Spec) -> None:
+    """The worker's loop: make the feeder, then feed every delivery in order until told to stop."""
+    for signum in (signal.SIGINT, signal.SIGTERM):  # the loop handles them (it flushes), then closes us
+        signal.signal(signum, signal.SIG_IGN)
+    try:
+        feeder = CalibratorFeeder(lambda: _make(spec))
+    except Exception as exc:  # noqa: BLE001 (handed to the loop, which raises it)
+        conn.send(("error", exc))
+        return
+    conn.send(("ready", (bool(feeder.calibrator.oracle), feeder.last)))
+    blocks: dict[str, shared_memory.SharedMemory] = {}
+    try:
+        while True:
+            try:
+                msg = conn.recv()
+            except EOFError:  # the loop is gone
+                return
+            if msg[0] == "stop":
+                return
+            _, name, current, layout, restart = msg
+            for old in [n for n in blocks if n not in current]:
+                blocks.pop(old).close()  # a block the loop replaced by a larger one
+            if layout and name not in blocks:
+                blocks[name] = shared_memory.SharedMemory(name=name)
+            scans = tuple(_unpack(blocks[name], stamp, entry) for stamp, entry in layout)
+            conn.send(feeder.feed(Delivery(scans=scans, restart=restart, active=())))
+    finally:
+        for block in blocks.values():
+            block.close()
+        conn.close()
+
+
+def _unpack(block: shared_memory.SharedMemory, stamp: float, entry: list) -> Scan:
+    """A Scan of private copies of the arrays in `block` (the loop reuses the block two frames on)."""
+    arrays = {f: np.ndarray(shape, dtype, buffer=block.buf, offset=off).copy() for f, dtype, shape, off in entry}
+    return Scan(stamp=stamp, **arrays)
