@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import itertools
+
 import numpy as np
 import trimesh
 
@@ -100,3 +102,28 @@ def test_vehicle_caster_moves_rays_into_the_template_frame():
     t_ref, _ = reference_cast(placed[box.faces], np.zeros_like(dirs), dirs)
     assert np.all(np.isfinite(t_ref))
     np.testing.assert_allclose(fast.t_m, t_ref, atol=1e-3)
+
+
+def test_segments_on_several_scenes_are_cast_alike_on_any_number_of_threads():
+    """run_segments: rays bounds[i]:bounds[i + 1] on scene i (None: no hits), chunks running across the
+    segment boundaries; each segment's hits equal a cast of it alone, on 1, 2 or 3 threads."""
+    near, far = _scene(np.zeros(3)), _scene(np.array([0.0, 0.0, -20.0]))
+    scenes = [SceneCaster(near, np.array([0.5, -0.5, 3.0])), None, SceneCaster(far, np.array([0.5, -0.5, 3.0]))]
+    dirs = _rays(20000, 2).astype(np.float32)  # 5 chunks of ~4096 rays on 2 threads
+    origins = np.zeros_like(dirs)
+    bounds = np.array([0, 9000, 9500, 20000])
+    embree = [s._scene if s is not None else None for s in scenes]
+    alone = [ParallelCaster(1).run(embree[i], origins[a:z], dirs[a:z], 500.0) if embree[i] is not None else None
+             for i, (a, z) in enumerate(itertools.pairwise(bounds))]
+    assert np.isfinite(alone[0].t_m).mean() > 0.9 and np.isfinite(alone[2].t_m).mean() > 0.5
+    for threads in (1, 2, 3):
+        pc = ParallelCaster(threads)
+        hits = pc.run_segments(embree, bounds, origins, dirs, 500.0)
+        pc.close()
+        for i, (a, z) in enumerate(itertools.pairwise(bounds)):
+            if alone[i] is None:
+                assert np.all(np.isinf(hits.t_m[a:z])) and np.all(hits.prim[a:z] == -1)
+            else:
+                np.testing.assert_array_equal(hits.t_m[a:z], alone[i].t_m)
+                np.testing.assert_array_equal(hits.prim[a:z], alone[i].prim)
+                np.testing.assert_array_equal(hits.normal[a:z], alone[i].normal)

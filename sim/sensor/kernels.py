@@ -155,14 +155,16 @@ def clear_slots(ray, slot_of_ray):
 
 
 @njit(cache=True, nogil=True)
-def count_returns(ray, t_hit_m, slot_of_ray, bg_valid, n_bg_valid, min_range_m, max_range_m):
-    """Returns in the frame: the static ones, changed where a vehicle is nearest (its range decides)."""
-    n = n_bg_valid
+def count_returns(ray, t_hit_m, slot_of_ray, bg_valid, bg_chunk_returns, chunk_bounds, min_range_m, max_range_m):
+    """Returns per chunk of rays chunk_bounds[c]:chunk_bounds[c + 1] ((C,) int64): the static ones
+    (bg_chunk_returns), changed where a vehicle is nearest (its range decides)."""
+    n = bg_chunk_returns.copy()
     for i in range(len(ray)):
         k = ray[i]
         if slot_of_ray[k] == i:
             t = t_hit_m[i]
-            n += np.int64(min_range_m <= t <= max_range_m) - np.int64(bg_valid[k])
+            n[np.searchsorted(chunk_bounds, k, side="right") - 1] += \
+                np.int64(min_range_m <= t <= max_range_m) - np.int64(bg_valid[k])
     return n
 
 
@@ -175,63 +177,67 @@ def _vehicle_intensity(reflectivity, cos_inc, r_true, ref_range_m):
 
 
 @njit(cache=True, nogil=True)
-def frame_returns(n, bg_t_m, bg_label, bg_intensity, slot_of_ray, cand_t_m, cand_pair, cand_normal, cand_d_tpl,
-                  pair_instance, pair_inv_scale, vehicle_label, vehicle_reflectivity, dirs_sensor, ray_time_s,
-                  ray_ring, min_range_m, max_range_m, noise, noise_sigma_m, ref_range_m, with_rays):
-    """The frame's n returns in firing order: the static background where no vehicle is nearer.
+def _vehicle_cos_incidence(normal_tpl, d_tpl, inv_scale, i, p):
+    """|cos incidence| of candidate i (pair p) on a scaled template's face: Embree's normal Ng and the ray
+    d' in the template frame, n ∝ R S⁻¹ Ng and d = R S d' → |Ng·d'| / |S⁻¹ Ng|; numpy's float32 dot over
+    its float64 norm."""
+    n0, n1, n2 = normal_tpl[i, 0], normal_tpl[i, 1], normal_tpl[i, 2]
+    x0, x1, x2 = np.float64(n0) * inv_scale[p, 0], np.float64(n1) * inv_scale[p, 1], np.float64(n2) * inv_scale[p, 2]
+    den = np.sqrt((x0 * x0 + x1 * x1) + x2 * x2)
+    dot = (n0 * d_tpl[i, 0] + n1 * d_tpl[i, 1]) + n2 * d_tpl[i, 2]  # float32
+    return np.float32(abs(dot) / max(den, 1e-30)) if den > 0 else np.float32(0.0)
 
-    bg_* : (N,) per ray (t_m float32, label uint8, intensity float32); slot_of_ray : (N,) int32, the nearest
-    vehicle candidate per ray or −1 (nearest_hits). Per candidate: cand_t_m (m,) float32, cand_pair (m,)
-    int64, Embree's normal (m, 3) float32 and the direction (m, 3) float32, both in the template frame. Per
-    pair: pair_instance (P,) int32 (the vehicle), pair_inv_scale (P, 3) float64 (vehicle → template scale).
-    noise : (n,) float32 standard normal draws, or empty for no range noise. min/max_range_m, noise_sigma_m,
-    vehicle_reflectivity, ref_range_m: float32. Vehicle |cos incidence| = |Ng·d'| / |S⁻¹Ng| (n ∝ R S⁻¹ Ng).
-    Returns ray (n,) int64 and range_m (n,) float32 (true range plus noise, ≥ 0) (both empty unless
-    with_rays), points (n, 3) float32 (range × ray direction, sensor frame), time_s (n,) float32,
-    ring (n,) int16, intensity (n,) float32, label (n,) uint8, instance (n,) int32.
+
+@njit(cache=True, nogil=True)
+def frame_returns(col_lo, col_hi, j_lo, j_hi, out, background, vehicles, dirs_sensor, col_time_s, min_range_m,
+                  max_range_m, noise, noise_sigma_m, vehicle_reflectivity, ref_range_m):
+    """Returns j_lo:j_hi of the frame, those of columns col_lo:col_hi, in firing order, written into `out`:
+    the static background where no vehicle is nearer. Chunks of columns run on separate threads.
+
+    out        : ray (n,) int64 and range_m (n,) float32 (true range plus noise, ≥ 0) (both may be empty:
+                 not written), points (n, 3) float32 (range × ray direction, sensor frame), time_s (n,)
+                 float32, ring (n,) int16, intensity (n,) float32, label (n,) uint8, instance (n,) int32
+    background : t_m (N,) float32, label (N,) uint8, intensity (N,) float32
+    vehicles   : slot_of_ray (N,) int32 (the nearest vehicle candidate per ray or −1, nearest_hits); per
+                 candidate t_m (m,) float32, pair (m,) int64, Embree's normal (m, 3) float32 and the
+                 direction (m, 3) float32, template frame; per pair instance (P,) int32 (the vehicle),
+                 inv_scale (P, 3) float64 (vehicle → template); the label of vehicle returns (uint8)
+    col_time_s : (C,) float32, each column's firing time; noise : (n,) float32 standard normal draws, or
+                 empty for no range noise; min/max_range_m, noise_sigma_m, vehicle_reflectivity,
+                 ref_range_m : float32
     """
-    ray = np.empty(n if with_rays else 0, np.int64)
-    range_m = np.empty(n if with_rays else 0, np.float32)
-    points = np.empty((n, 3), np.float32)
-    time_s = np.empty(n, np.float32)
-    ring = np.empty(n, np.int16)
-    intensity = np.empty(n, np.float32)
-    label = np.empty(n, np.uint8)
-    instance = np.empty(n, np.int32)
-    j = 0
-    for k in range(len(bg_t_m)):
-        i = slot_of_ray[k]
-        if i < 0:
-            t = bg_t_m[k]
+    ray, range_m, points, time_s, ring, intensity, label, instance = out
+    bg_t_m, bg_label, bg_intensity = background
+    slot_of_ray, cand_t_m, cand_pair, cand_normal, cand_d_tpl, pair_instance, pair_inv_scale, vehicle_label = \
+        vehicles
+    beams = len(bg_t_m) // len(col_time_s)
+    with_rays, with_noise = len(ray) > 0, len(noise) > 0
+    j = j_lo
+    for col in range(col_lo, col_hi):
+        for b in range(beams):
+            k = col * beams + b
+            i = slot_of_ray[k]
+            t = bg_t_m[k] if i < 0 else cand_t_m[i]
             if not (min_range_m <= t <= max_range_m):
                 continue
-            label[j], instance[j], intensity[j] = bg_label[k], -1, bg_intensity[k]
-        else:
-            t = cand_t_m[i]
-            if not (min_range_m <= t <= max_range_m):
-                continue
-            p = cand_pair[i]
-            n0, n1, n2 = cand_normal[i, 0], cand_normal[i, 1], cand_normal[i, 2]
-            x0 = np.float64(n0) * pair_inv_scale[p, 0]
-            x1 = np.float64(n1) * pair_inv_scale[p, 1]
-            x2 = np.float64(n2) * pair_inv_scale[p, 2]
-            den = np.sqrt((x0 * x0 + x1 * x1) + x2 * x2)
-            dot = (n0 * cand_d_tpl[i, 0] + n1 * cand_d_tpl[i, 1]) + n2 * cand_d_tpl[i, 2]  # float32
-            cos = np.float32(abs(dot) / max(den, 1e-30)) if den > 0 else np.float32(0.0)
-            label[j], instance[j] = vehicle_label, pair_instance[p]
-            intensity[j] = _vehicle_intensity(vehicle_reflectivity, cos, t, ref_range_m)
-        if j == n:
-            raise IndexError("frame_returns: more returns than counted")
-        r = t
-        if len(noise) > 0:
-            r = t + noise_sigma_m * noise[j]
-            if r < 0:  # numpy's maximum(r, 0) (NaN stays)
-                r = np.float32(0.0)
-        if with_rays:
-            ray[j], range_m[j] = k, r
-        time_s[j], ring[j] = ray_time_s[k], ray_ring[k]
-        points[j, 0], points[j, 1], points[j, 2] = r * dirs_sensor[k, 0], r * dirs_sensor[k, 1], r * dirs_sensor[k, 2]
-        j += 1
-    if j != n:
+            if j == j_hi:
+                raise IndexError("frame_returns: more returns than counted")
+            if i < 0:
+                label[j], instance[j], intensity[j] = bg_label[k], -1, bg_intensity[k]
+            else:
+                p = cand_pair[i]
+                cos = _vehicle_cos_incidence(cand_normal, cand_d_tpl, pair_inv_scale, i, p)
+                label[j], instance[j] = vehicle_label, pair_instance[p]
+                intensity[j] = _vehicle_intensity(vehicle_reflectivity, cos, t, ref_range_m)
+            r = t
+            if with_noise:
+                r = t + noise_sigma_m * noise[j]
+                if r < 0:  # numpy's maximum(r, 0) (NaN stays)
+                    r = np.float32(0.0)
+            if with_rays:
+                ray[j], range_m[j] = k, r
+            time_s[j], ring[j] = col_time_s[col], b
+            points[j, 0], points[j, 1], points[j, 2] = r * dirs_sensor[k, 0], r * dirs_sensor[k, 1], r * dirs_sensor[k, 2]
+            j += 1
+    if j != j_hi:
         raise IndexError("frame_returns: fewer returns than counted")
-    return ray, range_m, points, time_s, ring, intensity, label, instance

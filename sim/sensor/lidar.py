@@ -23,6 +23,7 @@ noise is drawn on a pool thread while the vehicles are cast. Frames are bit-iden
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -32,7 +33,7 @@ from sim.config import SensorConfig
 from sim.frames import R_world_vehicle, forward_world
 from sim.sensor import kernels
 from sim.sensor.catalogue import SensorSpec, check_sensor_config
-from sim.sensor.raycast import ParallelCaster, SceneCaster, VehicleCaster
+from sim.sensor.raycast import Hits, ParallelCaster, SceneCaster, VehicleCaster
 from sim.sensor.weather import rain
 from sim.world.types import (
     LABEL_CLUTTER,
@@ -216,6 +217,7 @@ class _Background:
     intensity: np.ndarray  # (N,) float32, in [0, 1]
     valid: np.ndarray  # (N,) bool, t_m within [min_range_m, max_range_m]: a return
     n_valid: int
+    chunk_valid: np.ndarray  # (T,) int64, returns among the rays of each chunk (Lidar.chunk_bounds)
 
 
 @dataclass(frozen=True, eq=False)
@@ -285,13 +287,12 @@ class Lidar:
         self.templates = templates
         C, B = cfg.columns, spec.beams
         self.columns, self.beams = C, B
-        # scan pattern: per-ray nominal direction (sensor frame), firing time, ring
+        # scan pattern: per-ray nominal direction (sensor frame), per-column firing time
         self.az_rad, self.el_rad = beam_directions(spec, C)
         self.dirs_sensor = _unit(self.az_rad, self.el_rad)  # (N, 3) float64
         self.dirs_sensor32 = self.dirs_sensor.astype(np.float32)
         self.col_time_s = np.arange(C) / (C * cfg.rate_hz)  # (C,) float64
-        self.ray_time_s = np.repeat(self.col_time_s, B).astype(np.float32)
-        self.ray_ring = np.tile(np.arange(B, dtype=np.int16), C)
+        self.col_time_s32 = self.col_time_s.astype(np.float32)  # a return's time_s: its column's
         # motion slices: runs of columns that share one vehicle pose (at the slice's mean firing time)
         if cfg.motion_slice_s > 0:
             slice_of_col = np.floor(self.col_time_s / cfg.motion_slice_s + 1e-9).astype(np.int64)
@@ -316,6 +317,9 @@ class Lidar:
         self.vehicles = VehicleCaster(templates)
         self._background: _Background | None = None
         self._slot_of_ray = np.full(C * B, -1, np.int32)  # scratch of kernels.nearest_hits, −1 between frames
+        # the frame's rays in one chunk of whole columns per thread (kernels.frame_returns)
+        self.chunk_cols = np.arange(self.caster.threads + 1) * C // self.caster.threads
+        self.chunk_bounds = self.chunk_cols * B
 
     # -- 1. background --------------------------------------------------------------------------------
     def ray_directions_local(self, R_road_sensor: np.ndarray) -> np.ndarray:
@@ -335,9 +339,10 @@ class Lidar:
         label = np.zeros(len(hits.prim), np.uint8)
         label[hit] = self.static.face_label[hits.prim[hit]]
         valid = (hits.t_m >= spec.min_range_m) & (hits.t_m <= spec.max_range_m)
+        chunk_valid = np.add.reduceat(valid.astype(np.int64), self.chunk_bounds[:-1])
         self._background = _Background(key, hits.t_m, label,
                                        _intensity(label, _cos_incidence(hits.normal, dirs_local), hits.t_m),
-                                       valid, int(np.count_nonzero(valid)))
+                                       valid, int(chunk_valid.sum()), chunk_valid)
         return self._background
 
     # -- 2. vehicles ----------------------------------------------------------------------------------
@@ -440,27 +445,14 @@ class Lidar:
         # the vehicle rays are made and cast (two fills draw what one fill draws)
         noise = np.empty(len(bg.t_m) if cfg.range_noise_m > 0 else 0, np.float32)  # n ≤ N; pages touched: n
         n_early = bg.n_valid if len(noise) and pairs.beyond_m(spec.min_range_m) else 0
-        early = self.caster.submit(rng.standard_normal, out=noise[:n_early], dtype=np.float32) if n_early else None
+        early = self.caster.share([functools.partial(rng.standard_normal, out=noise[:n_early], dtype=np.float32)]
+                                  if n_early else [])
         vr = self._template_rays(pairs, bg)
         hits = self.vehicles.cast_segments(self.caster, pairs.keys, vr.bounds, vr.o_tpl, vr.d_tpl, vr.tfar_m)
-        min_r, max_r = np.float32(spec.min_range_m), np.float32(spec.max_range_m)
-        try:
-            # nearest surface per ray: the background unless a vehicle is nearer; then the sensor effects,
-            # drawn in a fixed order from the one generator
-            kernels.nearest_hits(vr.ray, hits.t_m, self._slot_of_ray)
-            n = kernels.count_returns(vr.ray, hits.t_m, self._slot_of_ray, bg.valid, bg.n_valid, min_r, max_r)
-            if early is not None:
-                early.result()
-            if len(noise):
-                rng.standard_normal(out=noise[n_early:n], dtype=np.float32)
-            ray, r, points, time_s, ring, intensity, label, instance = kernels.frame_returns(
-                n, bg.t_m, bg.label, bg.intensity, self._slot_of_ray, hits.t_m, vr.pair, hits.normal, vr.d_tpl,
-                pairs.vehicle.astype(np.int32), pairs.inv_scale, np.uint8(LABEL_VEHICLE),
-                REFLECTIVITY[LABEL_VEHICLE], self.dirs_sensor32, self.ray_time_s, self.ray_ring, min_r, max_r,
-                noise[:n], np.float32(cfg.range_noise_m), np.float32(INTENSITY_REF_RANGE_M),
-                cfg.angle_jitter_deg > 0)
-        finally:
-            kernels.clear_slots(vr.ray, self._slot_of_ray)
+        early.finish()
+        ray, r, points, time_s, ring, intensity, label, instance = self._returns(bg, pairs, vr, hits, noise, n_early)
+        # the other sensor effects, drawn after the range noise in a fixed order from the one generator
+        n = len(time_s)
         if cfg.angle_jitter_deg > 0:
             # the reported direction deviates from the true ray (encoder/calibration noise); cast unchanged
             sigma = np.radians(cfg.angle_jitter_deg)
@@ -481,6 +473,37 @@ class Lidar:
                           vehicle_ids=np.asarray(track.ids, dtype=str) if len(track) else np.zeros(0, dtype=str),
                           vehicles_mid=track.states_at(stamp_s + 0.5 / cfg.rate_hz))
 
+    def _returns(self, bg: _Background, pairs: _Pairs, vr: _VehicleRays, hits: Hits, noise: np.ndarray,
+                 n_drawn: int) -> tuple[np.ndarray, ...]:
+        """The frame's returns (kernels.frame_returns' `out`): the nearest surface per ray, the background
+        unless a vehicle is nearer, with range noise (noise[:n_drawn] drawn already, the rest drawn here)
+        and intensity; one chunk of rays per thread."""
+        cfg, spec = self.cfg, self.spec
+        min_r, max_r = np.float32(spec.min_range_m), np.float32(spec.max_range_m)
+        try:
+            kernels.nearest_hits(vr.ray, hits.t_m, self._slot_of_ray)
+            counts = kernels.count_returns(vr.ray, hits.t_m, self._slot_of_ray, bg.valid, bg.chunk_valid,
+                                           self.chunk_bounds, min_r, max_r)
+            starts = np.concatenate([[0], np.cumsum(counts)])
+            n = int(starts[-1])
+            if len(noise):
+                self.rng.standard_normal(out=noise[n_drawn:n], dtype=np.float32)
+            out = _frame_arrays(n, with_rays=cfg.angle_jitter_deg > 0)
+            background = (bg.t_m, bg.label, bg.intensity)
+            vehicles = (self._slot_of_ray, hits.t_m, vr.pair, hits.normal, vr.d_tpl, pairs.vehicle.astype(np.int32),
+                        pairs.inv_scale, np.uint8(LABEL_VEHICLE))
+
+            def fill(c: int) -> None:  # returns starts[c]:starts[c + 1], those of the rays of chunk c
+                kernels.frame_returns(self.chunk_cols[c], self.chunk_cols[c + 1], starts[c], starts[c + 1], out,
+                                      background, vehicles, self.dirs_sensor32, self.col_time_s32, min_r, max_r,
+                                      noise[:n], np.float32(cfg.range_noise_m), REFLECTIVITY[LABEL_VEHICLE],
+                                      np.float32(INTENSITY_REF_RANGE_M))
+
+            self.caster.share([functools.partial(fill, c) for c in range(len(counts))]).finish()
+            return out
+        finally:
+            kernels.clear_slots(vr.ray, self._slot_of_ray)
+
     def close(self) -> None:
         self.caster.close()
 
@@ -492,6 +515,13 @@ def _rotate(heading_rad: np.ndarray, slope_rad: np.ndarray, v: np.ndarray, roll_
     x, y, z = v[:, 0], cr * v[:, 1] - sr * v[:, 2], sr * v[:, 1] + cr * v[:, 2]  # Rx(roll) first
     # R's columns: forward (ch cs, sh cs, ss), left (−sh, ch, 0), up (−ch ss, −sh ss, cs)
     return np.stack([ch * cs * x - sh * y - ch * ss * z, sh * cs * x + ch * y - sh * ss * z, ss * x + cs * z], axis=1)
+
+
+def _frame_arrays(n: int, with_rays: bool) -> tuple[np.ndarray, ...]:
+    """Empty outputs of kernels.frame_returns for n returns (ray and range_m only if with_rays)."""
+    m = n if with_rays else 0
+    return (np.empty(m, np.int64), np.empty(m, np.float32), np.empty((n, 3), np.float32), np.empty(n, np.float32),
+            np.empty(n, np.int16), np.empty(n, np.float32), np.empty(n, np.uint8), np.empty(n, np.int32))
 
 
 def _intensity(label: np.ndarray, cos_inc: np.ndarray, r_true_m: np.ndarray) -> np.ndarray:

@@ -12,8 +12,9 @@ copies). A ray that misses keeps its tfar and reports geomID −1.
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable, Sequence
-from concurrent.futures import Future, ThreadPoolExecutor
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Any
 
@@ -55,19 +56,16 @@ def _embree_scene(vertices: np.ndarray, faces: np.ndarray) -> rtcs.EmbreeScene |
 
 class ParallelCaster:
     """Casts batches on `threads` threads, the calling one and a pool of threads − 1 (embreex releases the
-    GIL), in ≥ 8 chunks for load balance; the pool also runs other GIL-free work beside a cast (`submit`)."""
+    GIL), in ≥ 8 chunks for load balance; the pool also runs other GIL-free work beside a cast (`share`)."""
 
     def __init__(self, threads: int = 1):
         self.threads = max(int(threads), 1)
         self._pool = ThreadPoolExecutor(self.threads - 1) if self.threads > 1 else None
 
-    def submit(self, fn: Callable[..., Any], *args: Any, **kwargs: Any) -> Future:
-        """fn(*args, **kwargs) on a pool thread; on the calling thread, done on return, without a pool."""
-        if self._pool is not None:
-            return self._pool.submit(fn, *args, **kwargs)
-        done: Future = Future()
-        done.set_result(fn(*args, **kwargs))
-        return done
+    def share(self, tasks: Sequence[Callable[[], Any]]) -> SharedTasks:
+        """Start `tasks` on the pool's threads; SharedTasks.finish() runs what no pool thread has taken yet
+        on the calling thread and waits for the rest (so a busy pool holds nothing up)."""
+        return SharedTasks(self._pool, tasks, min(self.threads - 1, len(tasks)))
 
     def run(self, scene: rtcs.EmbreeScene | None, origins: np.ndarray, dirs: np.ndarray,
             tfar_m: np.ndarray | float) -> Hits:
@@ -100,25 +98,31 @@ class ParallelCaster:
                 hits.prim[a:z][hit] = r["primID"][hit]
                 hits.normal[a:z] = r["Ng"]
 
-        # the calling thread and the pool's take chunks from one iterator (atomic under the GIL): a pool
-        # thread busy with other work (`submit`) leaves its share to the others instead of holding it up
-        queue = iter(tasks)
-
-        def drain() -> None:
-            for task in queue:
-                cast(task)
-
-        helpers = [self._pool.submit(drain) for _ in range(min(self.threads - 1, len(tasks) - 1))] \
-            if self._pool is not None else []
-        drain()
-        for helper in helpers:
-            helper.result()
+        self.share([functools.partial(cast, task) for task in tasks]).finish()
         return hits
 
     def close(self) -> None:
         if self._pool is not None:
             self._pool.shutdown(wait=True)
             self._pool = None
+
+
+class SharedTasks:
+    """Tasks taken in turn by pool threads and, at finish(), the calling thread: each runs once, on whichever
+    thread takes it first (a list iterator's next is atomic under the GIL)."""
+
+    def __init__(self, pool: ThreadPoolExecutor | None, tasks: Sequence[Callable[[], Any]], helpers: int):
+        self._queue = iter(list(tasks))
+        self._helpers = [pool.submit(self._drain) for _ in range(helpers)] if pool is not None else []
+
+    def _drain(self) -> None:
+        for task in self._queue:
+            task()
+
+    def finish(self) -> None:
+        self._drain()
+        for helper in self._helpers:
+            helper.result()
 
 
 def _chunks(pieces: list[tuple[Any, int, int]], step: int) -> list[list[tuple[Any, int, int]]]:
