@@ -201,11 +201,9 @@ def describe_clusters(
     seg = np.repeat(np.arange(starts.size), counts)  # cluster slot of each sorted point
     centroid = np.add.reduceat(p, starts, axis=0) / counts[:, None]
     t_mean = np.add.reduceat(t, starts) / counts
-    on_plane = p - (height[:, None]) * normal  # each point dropped onto the road plane
-    # bootstrap: horizontally nearest point
-    horiz = p - np.outer(p_n, normal)
-    rho = np.einsum("ij,ij->i", horiz, horiz)
-    nearest = on_plane[_first_argmin(rho, starts)]
+    # bootstrap: horizontally nearest point, dropped onto the road plane
+    k = _horizontally_nearest(p, p_n, normal, starts)
+    nearest = p[k] - height[k, None] * normal
     near_side = None
     if u is not None:
         # each cluster measured across its own travel direction where the road's shape is known (on a
@@ -213,14 +211,12 @@ def describe_clusters(
         # extreme: half its length times the turn)
         uc = np.broadcast_to(u, centroid.shape) if heading is None else heading(centroid)
         wc = np.cross(normal, uc)
-        along = np.einsum("ij,ij->i", p, uc[seg])
-        along = np.add.reduceat(along, starts) / counts
-        lat = np.einsum("ij,ij->i", p, wc[seg])
         # q: lateral distance towards the sensor's side of the cluster; the near side is its low end. Its
         # minimum is pulled towards the sensor by range noise, the more the more points (abeam); the
         # median of the points within side_band_m of it is not (side points spread evenly about it)
         sign = np.where(np.einsum("ij,ij->i", centroid, wc) >= 0.0, 1.0, -1.0)
-        q = lat * sign[seg]
+        along, q = _along_and_q(p, np.ascontiguousarray(uc), wc, sign, seg)
+        along = np.add.reduceat(along, starts) / counts
         q_lo, q_hi = _band_middle(q, starts, side_band_m)
         lat_side = sign * 0.5 * (q_lo + q_hi)
         near_side = -d * normal + along[:, None] * uc + lat_side[:, None] * wc
@@ -266,18 +262,44 @@ def _counting_sort(labels, n_labels):
 
 
 @njit(cache=True)
-def _first_argmin(values, starts):
-    """(m,) index of the first minimum of values within each segment [starts[k], starts[k+1])."""
+def _horizontally_nearest(p, p_n, normal, starts):
+    """(m,) index of the first point of each segment [starts[k], starts[k+1]) with the least squared
+    horizontal distance |p - (p·n) n|² (p_n = p·n). p (n, 3) float64."""
     m = starts.size
     out = np.empty(m, np.int64)
     for k in range(m):
-        end = starts[k + 1] if k + 1 < m else values.size
-        best = starts[k]
-        for i in range(starts[k] + 1, end):
-            if values[i] < values[best]:
-                best = i
+        end = starts[k + 1] if k + 1 < m else p.shape[0]
+        best, best_rho = -1, 0.0
+        for i in range(starts[k], end):
+            h0 = p[i, 0] - p_n[i] * normal[0]
+            h1 = p[i, 1] - p_n[i] * normal[1]
+            h2 = p[i, 2] - p_n[i] * normal[2]
+            rho = _dot3(h0, h1, h2, h0, h1, h2)
+            if best < 0 or rho < best_rho:
+                best, best_rho = i, rho
         out[k] = best
     return out
+
+
+@njit(cache=True)
+def _along_and_q(p, uc, wc, sign, seg):
+    """Per point: along = p · uc[seg] and q = (p · wc[seg]) sign[seg].
+    p (n, 3) float64; uc, wc (m, 3) per cluster; sign (m,); seg (n,) cluster of each point."""
+    n = p.shape[0]
+    along = np.empty(n)
+    q = np.empty(n)
+    for i in range(n):
+        c = seg[i]
+        along[i] = _dot3(p[i, 0], p[i, 1], p[i, 2], uc[c, 0], uc[c, 1], uc[c, 2])
+        q[i] = _dot3(p[i, 0], p[i, 1], p[i, 2], wc[c, 0], wc[c, 1], wc[c, 2]) * sign[c]
+    return along, q
+
+
+@njit(cache=True)
+def _dot3(a0, a1, a2, b0, b1, b2):
+    """a · b in float64 as numpy's einsum("ij,ij->i") sums three terms (its SIMD pairs the outer two), so
+    the tracked points stay those of the numpy code this replaced, to the bit."""
+    return (a0 * b0 + a2 * b2) + a1 * b1
 
 
 @njit(cache=True)

@@ -12,6 +12,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 
 
 @dataclass(frozen=True)
@@ -65,10 +66,20 @@ def ransac_plane(
     if not np.any(ok):
         return None
     d = -np.einsum("ij,ij->i", nrm, a)
-    counts = np.count_nonzero(np.abs(points @ nrm.T + d) < threshold_m, axis=0)
+    counts = _inlier_counts(points @ nrm.T, d, threshold_m)  # numpy's product, then one fused pass
     counts[~ok] = -1
     best = int(np.argmax(counts))
     return _finish(points, nrm[best], float(d[best]), threshold_m, cos_tilt)
+
+
+@njit(cache=True)
+def _inlier_counts(dist, d, threshold_m):
+    """(K,) int64: per column k, the rows with |dist[i, k] + d[k]| < threshold_m; dist (n, K) float64."""
+    counts = np.zeros(dist.shape[1], np.int64)
+    for i in range(dist.shape[0]):
+        for k in range(dist.shape[1]):
+            counts[k] += abs(dist[i, k] + d[k]) < threshold_m
+    return counts
 
 
 def ransac_plane_reference(

@@ -1,8 +1,10 @@
 """Multi-vehicle tracking: one Kalman filter (constant velocity, 3-D) per track, Mahalanobis gating,
 Hungarian assignment (scipy linear_sum_assignment), birth and death, and an RTS smoother over a finished
-track (the paper's KF-smoothed trajectory). The filter is filterpy's, in its functional form
-(filterpy.kalman.predict / update / rts_smoother): the same arithmetic as its KalmanFilter class without
-the class's per-call bookkeeping (copies of every prior and posterior), which cost as much as the maths.
+track (the paper's KF-smoothed trajectory). The smoother is filterpy's (rts_smoother); predict and update
+are filterpy.kalman.predict / update written out for this filter (`kf_predict`, `kf_update`): the same
+numpy products, minus the wrappers and the products with the measurement matrix H = [I 0], which are its
+slices (a BLAS product with exact 0s and 1s is exact), so the states are filterpy's to the bit (tested);
+they ran ~50 times a frame and cost more than the rest of the tracker.
 
 Each detection carries its own time (the mean firing time of its points within the revolution), and
 every prediction goes to that time: a vehicle seen early in a sweep and one seen late are each compared
@@ -16,12 +18,11 @@ from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
-from filterpy.kalman import predict, rts_smoother, update
+from filterpy.kalman import rts_smoother
 from scipy.optimize import linear_sum_assignment
 
 from calib.detection import Detections
 
-_H = np.hstack([np.eye(3), np.zeros((3, 3))])
 _BIG = 1e12
 _CROSS_SPEED_VAR = 2.0**2  # (m/s)², sideways speed prior of a new track once the road direction is known
 
@@ -47,13 +48,29 @@ def cv_Q(dt: float, accel_var: float) -> np.ndarray:
     return Q
 
 
+def kf_predict(x: np.ndarray, P: np.ndarray, F: np.ndarray, Q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """filterpy.kalman.predict(x, P, F, Q): x (6,), P (6, 6) → the prior."""
+    return np.dot(F, x), np.dot(np.dot(F, P), F.T) + Q
+
+
+def kf_update(x: np.ndarray, P: np.ndarray, z: np.ndarray, R: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """filterpy.kalman.update(x, P, z, R, H) for H = [I 0] (the position is measured): z (3,), R (3, 3)."""
+    PHT = np.ascontiguousarray(P[:, :3])  # P Hᵀ, laid out as filterpy's product is
+    K = np.dot(PHT, np.linalg.inv(P[:3, :3] + R))  # S = H P Hᵀ + R
+    x = x + np.dot(K, z - x[:3])
+    I_KH = _I6.copy()
+    I_KH[:, :3] -= K
+    return x, np.dot(np.dot(I_KH, P), I_KH.T) + np.dot(np.dot(K, R), K.T)  # Joseph form, as filterpy
+
+
 def gate_all(X: np.ndarray, P: np.ndarray, t_last: np.ndarray, Z: np.ndarray, t_det: np.ndarray,
-             accel_var: float, meas_var: float) -> np.ndarray:
+             accel_var: float, meas_var: float, gate: float | None = None) -> np.ndarray:
     """(T, M) squared Mahalanobis distances of every track's prediction to every detection, each
     predicted to the detection's own time.
 
     X : (T, 6) states, P : (T, 6, 6), t_last : (T,) s; Z : (T, M, 3) the measurement each track would use;
-    t_det : (M,) s.
+    t_det : (M,) s. gate : pairs certainly beyond it (|innovation|² > 2 gate trace(S), while the distance
+    is ≥ |innovation|² / trace(S)) get inf without a solve; the others are computed as without it.
     """
     dt = t_det[None, :] - t_last[:, None]  # (T, M)
     pred = X[:, None, :3] + dt[..., None] * X[:, None, 3:]
@@ -65,7 +82,13 @@ def gate_all(X: np.ndarray, P: np.ndarray, t_last: np.ndarray, Z: np.ndarray, t_
         + (accel_var * np.abs(dt) ** 3 / 3 + meas_var)[..., None, None] * _I3
     )
     innov = Z - pred
-    return np.einsum("tmi,tmi->tm", innov, np.linalg.solve(S, innov[..., None])[..., 0])
+    if gate is None:
+        return np.einsum("tmi,tmi->tm", innov, np.linalg.solve(S, innov[..., None])[..., 0])
+    d2 = np.full(dt.shape, np.inf)
+    near = np.einsum("tmi,tmi->tm", innov, innov) <= 2.0 * gate * np.trace(S, axis1=2, axis2=3)
+    d_in = innov[near]
+    d2[near] = np.einsum("ki,ki->k", d_in, np.linalg.solve(S[near], d_in[..., None])[..., 0])
+    return d2
 
 
 @dataclass(frozen=True)
@@ -104,8 +127,7 @@ class Track:
 
     def update(self, z: np.ndarray, t: float, accel_var: float, truncated: bool = False) -> None:
         dt = max(t - self.t, 0.0)
-        x, P = predict(self.x, self.P, cv_F(dt), cv_Q(dt, accel_var))
-        self.x, self.P = update(x, P, z, self.R, _H)
+        self.x, self.P = kf_update(*kf_predict(self.x, self.P, cv_F(dt), cv_Q(dt, accel_var)), z, self.R)
         self.t = t
         self.hits += 1
         self.misses = 0
@@ -131,7 +153,7 @@ class Track:
         for k in range(1, n):
             dt = max(ts[k] - ts[k - 1], 0.0)
             Fs[k - 1], Qs[k - 1] = cv_F(dt), cv_Q(dt, accel_var)
-            x, P = update(*predict(x, P, Fs[k - 1], Qs[k - 1]), zs[k], self.R, _H)
+            x, P = kf_update(*kf_predict(x, P, Fs[k - 1], Qs[k - 1]), zs[k], self.R)
             Xs[k], Ps[k] = x, P
         xs, _, _, _ = rts_smoother(Xs, Ps, Fs, Qs)
         return FinishedTrack(self.id, xs[:, :3], xs[:, 3:], ts, self.mode, self.gen)
@@ -196,7 +218,7 @@ class Tracker:
             side = np.array([trk.mode == "near_side" and dets.near_side is not None for trk in self.tracks])
             Z = np.where(side[:, None, None], (dets.near_side if dets.near_side is not None
                                                else dets.nearest)[None], dets.nearest[None])
-            d2 = gate_all(X, P, t_last, Z, t_det, self.accel_var, self.p.meas_sigma_m**2)
+            d2 = gate_all(X, P, t_last, Z, t_det, self.accel_var, self.p.meas_sigma_m**2, self.p.gate_chi2)
             cost = np.where(d2 <= self.p.gate_chi2, d2, _BIG)
         matched_trk, matched_det = set(), set()
         if cost.size:

@@ -142,3 +142,28 @@ def test_label_order_and_band_middle_match_numpy():
         lo, hi = _band_middle(q, starts, band)
         np.testing.assert_array_equal(lo, q_sorted[starts + (in_band - 1) // 2])
         np.testing.assert_array_equal(hi, q_sorted[starts + in_band // 2])
+
+
+def test_tracked_point_kernels_match_the_numpy_expressions_they_replaced():
+    """_horizontally_nearest and _along_and_q give, to the bit, what numpy's outer/einsum expressions
+    gave (the pinned estimates rest on them)."""
+    from calib.detection import _along_and_q, _horizontally_nearest
+
+    rng = np.random.default_rng(6)
+    counts = rng.integers(1, 80, 60)
+    starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    seg = np.repeat(np.arange(counts.size), counts)
+    p = rng.normal(0, 30, (seg.size, 3))
+    p[5] = p[4]  # a tie: the first point wins
+    normal = np.array([0.02, -0.05, 1.0]) / np.linalg.norm([0.02, -0.05, 1.0])
+    p_n = p @ normal
+    horiz = p - np.outer(p_n, normal)
+    rho = np.einsum("ij,ij->i", horiz, horiz)
+    want = [int(starts[k] + np.argmin(rho[seg == k])) for k in range(counts.size)]
+    assert _horizontally_nearest(p, p_n, normal, starts).tolist() == want
+    uc = rng.normal(size=(counts.size, 3))
+    wc = np.cross(normal, uc)
+    sign = np.where(rng.random(counts.size) < 0.5, 1.0, -1.0)
+    along, q = _along_and_q(p, uc, wc, sign, seg)
+    np.testing.assert_array_equal(along, np.einsum("ij,ij->i", p, uc[seg]))
+    np.testing.assert_array_equal(q, np.einsum("ij,ij->i", p, wc[seg]) * sign[seg])
