@@ -318,12 +318,13 @@ def test_same_seed_same_frame_and_background_cache():
 
 
 def test_frames_are_identical_on_any_number_of_threads():
-    """Same seed, 1, 2 or 3 ray-casting threads: the same frame bit for bit (the range noise is drawn on a
-    pool thread beside the vehicle casts when threads > 1)."""
-    kw = {"range_noise_m": 0.03, "dropout": 0.05}
-    frames = [make_lidar(road_scene(), threads=n, seed=5, **kw).scan(0.0, R_from_rpy_deg(1.0, -2.0, 3.0),
-                                                                     states(0.0, MOVING), states(0.1, MOVING))
-              for n in (1, 2, 3)]
+    """Same seed, 1, 2 or 3 ray-casting threads: the same frame bit for bit (a large frame's range noise is
+    drawn on a pool thread beside the vehicle casts and its returns are written in one chunk per thread)."""
+    kw = {"model": "ouster-os1-128", "columns": 1024, "range_noise_m": 0.03, "dropout": 0.05}
+    lidars = [make_lidar(road_scene(), threads=n, seed=5, **kw) for n in (1, 2, 3)]
+    assert [lidar.parallel_frame for lidar in lidars] == [False, True, True]  # 131,072 rays: split
+    frames = [lidar.scan(0.0, R_from_rpy_deg(1.0, -2.0, 3.0), states(0.0, MOVING), states(0.1, MOVING))
+              for lidar in lidars]
     assert (frames[0].label == LABEL_VEHICLE).sum() > 100
     for f in frames[1:]:
         for field in ("points_sensor", "time_s", "ring", "intensity", "label", "instance"):
@@ -334,11 +335,10 @@ def test_frames_are_identical_on_any_number_of_threads():
 def test_range_noise_is_the_generators_normals_in_firing_order(rows):
     """The noise of return j is σ · the generator's j-th float32 standard normal, whether the draws are
     split around the vehicle casts (no vehicle near the sensor) or made at once (a bus around it)."""
-    sigma, R = 0.05, R_from_rpy_deg(0.5, 1.0, -2.0)
+    sigma, R, kw = 0.05, R_from_rpy_deg(0.5, 1.0, -2.0), {"model": "ouster-os1-128", "columns": 1024, "threads": 2}
     scene = road_scene(dome_m=150.0)
-    clean = make_lidar(scene, threads=2).scan(0.0, R, states(0.0, rows), states(0.1, rows))
-    noisy = make_lidar(scene, threads=2, range_noise_m=sigma, seed=11).scan(0.0, R, states(0.0, rows),
-                                                                           states(0.1, rows))
+    clean = make_lidar(scene, **kw).scan(0.0, R, states(0.0, rows), states(0.1, rows))
+    noisy = make_lidar(scene, range_noise_m=sigma, seed=11, **kw).scan(0.0, R, states(0.0, rows), states(0.1, rows))
     z = np.random.default_rng(11).standard_normal(len(clean), dtype=np.float32)
     assert len(noisy) == len(clean) and (clean.label == LABEL_VEHICLE).sum() > 100
     r_clean = np.linalg.norm(clean.points_sensor.astype(np.float64), axis=1)

@@ -51,6 +51,7 @@ from sim.world.vehicles import template_keys
 REFLECTIVITY = np.zeros(8, dtype=np.float32)
 REFLECTIVITY[[LABEL_NONE, LABEL_ROAD, LABEL_TERRAIN, LABEL_CLUTTER, LABEL_VEHICLE]] = [0.0, 0.12, 0.3, 0.5, 0.6]
 INTENSITY_REF_RANGE_M = 10.0
+PARALLEL_FRAME_MIN_RAYS = 1 << 17  # frames of fewer rays are not split over threads (only their casts are)
 
 
 @dataclass(frozen=True, eq=False)
@@ -317,8 +318,11 @@ class Lidar:
         self.vehicles = VehicleCaster(templates)
         self._background: _Background | None = None
         self._slot_of_ray = np.full(C * B, -1, np.int32)  # scratch of kernels.nearest_hits, −1 between frames
-        # the frame's rays in one chunk of whole columns per thread (kernels.frame_returns)
-        self.chunk_cols = np.arange(self.caster.threads + 1) * C // self.caster.threads
+        # the frame's rays in one chunk of whole columns per thread (kernels.frame_returns); small frames in
+        # one, with their noise drawn on this thread (a thread handoff would cost about what it saves)
+        self.parallel_frame = self.caster.threads > 1 and C * B >= PARALLEL_FRAME_MIN_RAYS
+        n_chunks = self.caster.threads if self.parallel_frame else 1
+        self.chunk_cols = np.arange(n_chunks + 1) * C // n_chunks
         self.chunk_bounds = self.chunk_cols * B
 
     # -- 1. background --------------------------------------------------------------------------------
@@ -444,7 +448,7 @@ class Lidar:
         # minimum range every static return stays, so the first bg.n_valid draws run on a pool thread while
         # the vehicle rays are made and cast (two fills draw what one fill draws)
         noise = np.empty(len(bg.t_m) if cfg.range_noise_m > 0 else 0, np.float32)  # n ≤ N; pages touched: n
-        n_early = bg.n_valid if len(noise) and pairs.beyond_m(spec.min_range_m) else 0
+        n_early = bg.n_valid if len(noise) and self.parallel_frame and pairs.beyond_m(spec.min_range_m) else 0
         early = self.caster.share([functools.partial(rng.standard_normal, out=noise[:n_early], dtype=np.float32)]
                                   if n_early else [])
         vr = self._template_rays(pairs, bg)
