@@ -108,11 +108,11 @@ def _raw_frame_costs_s(scenario, world, reps: int = 7) -> tuple[float, float, fl
     return (float(np.median(cast)), float(np.median(calib)), float(np.median(record)), len(dirs), len(after))
 
 
-def bench_case(name: str, scenario, rrd: bool) -> dict:
+def bench_case(name: str, scenario, rrd: bool, runs_in: str = "thread") -> dict:
     from sim.config import with_overrides
     from sim.loop.run import build_world, run_scenario, seeds
 
-    scenario = with_overrides(scenario, **{"output.rrd": rrd})
+    scenario = with_overrides(scenario, **{"output.rrd": rrd, "calibrator.runs_in": runs_in})
     world = build_world(scenario, seeds(scenario.seed))
     sumo_s = _raw_sumo_s(scenario, world)
     cast_s, calib_s, record_s, rays, vehicles = _raw_frame_costs_s(scenario, world)
@@ -139,11 +139,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--frames", type=int, help="LiDAR frames per case instead of --duration (10 Hz), as "
                         "the other benches take it: `roadcal bench --json --frames 1` is a quick run of all")
     parser.add_argument("--json", action="store_true", help="print one JSON object of the figures")
+    parser.add_argument("--runs-in", choices=("thread", "process"), default="thread",
+                        help="where the calibrator works (calibrator.runs_in; default thread)")
     args = parser.parse_args(argv)
     if args.frames is not None and args.frames < 1:
         parser.error(f"--frames {args.frames}: must be >= 1")
     duration_s = args.frames / 10.0 if args.frames is not None else args.duration  # both cases run at 10 Hz
-    cases = [bench_case(name, scenario, rrd) for name, scenario in _scenarios(duration_s)
+    cases = [bench_case(name, scenario, rrd, args.runs_in) for name, scenario in _scenarios(duration_s)
              for rrd in (False, True)]
     head = next(c for c in cases if c["case"] == HEADLINE)
     if args.json:

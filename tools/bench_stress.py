@@ -8,6 +8,8 @@ the same run on the same cells (`roadcal stress` end to end: validation done, th
             is already up) is timed apart and reported, not charged.
   shared  — one cell compared across 2 calibrators on shared scans against the same cell with 1;
             ratio = wall(2 calibrators) / wall(1), target <= 1.3.
+  shared-process — the same 2 calibrators each in its own process (calibrator.runs_in = "process")
+            against the same 1-calibrator baseline (on a thread, the default).
 
 Cells: the default straight (OS1-64 1024x10, 1800 veh/h), recording off, --duration simulated seconds.
 
@@ -23,16 +25,16 @@ import time
 from pathlib import Path
 
 HEADLINE = "workers"
-TARGETS = {"workers": 0.56, "ray": 1.1, "shared": 1.3}
+TARGETS = {"workers": 0.56, "ray": 1.1, "shared": 1.3, "shared-process": 1.3}
 
 
-def _plan(duration_s: float, axes: dict):
+def _plan(duration_s: float, axes: dict, runs_in: str = "thread"):
     from sim.stress.cells import expand
     from sim.stress.plan import parse_plan
     from tools.cli import find_scenario
 
     data = {"name": "bench", "base": "straight", "seeds": [1], "axes": axes,
-            "set": {"duration_s": duration_s, "output.rrd": False}}
+            "set": {"duration_s": duration_s, "output.rrd": False, "calibrator.runs_in": runs_in}}
     plan = parse_plan(data, "roadcal bench stress", find_base=find_scenario)
     return plan, expand(plan)
 
@@ -66,6 +68,7 @@ def bench(duration_s: float) -> list[dict]:
         ray.shutdown()
     one_cal = _wall_s(*_plan(duration_s, {"calibrator.name": ["centreline"]}), workers=1)
     two_cal = _wall_s(*_plan(duration_s, {"calibrator.name": ["centreline", "wen2023"]}), workers=1)
+    two_proc = _wall_s(*_plan(duration_s, {"calibrator.name": ["centreline", "wen2023"]}, "process"), workers=1)
     r = lambda x: round(x, 3)
     return [
         {"case": "workers", "what": "4 cells, 2 worker processes vs 1", "wall_s": r(two_w), "baseline_s": r(one_w),
@@ -75,6 +78,8 @@ def bench(duration_s: float) -> list[dict]:
          "ratio_with_init": r((on_ray + init_s) / two_w)},
         {"case": "shared", "what": "1 cell, 2 calibrators on shared scans vs 1 calibrator", "wall_s": r(two_cal),
          "baseline_s": r(one_cal), "ratio": r(two_cal / one_cal), "target": TARGETS["shared"]},
+        {"case": "shared-process", "what": "the same, each calibrator in its own process", "wall_s": r(two_proc),
+         "baseline_s": r(one_cal), "ratio": r(two_proc / one_cal), "target": TARGETS["shared-process"]},
     ]
 
 

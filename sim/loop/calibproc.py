@@ -72,6 +72,10 @@ class ProcessStage:
     """The calibrator in a worker process; scans in shared memory, outcomes back in submission order."""
 
     def __init__(self, name: str, params: dict) -> None:
+        from calib import make_calibrator
+
+        # made here too: a bad key raises now, as on the thread, and the oracle flag is known at once
+        self.oracle = bool(make_calibrator(name, **params).oracle)
         self._spec = _Spec(name, dict(params))
         ctx = mp.get_context("spawn")  # never fork a process that holds SUMO, Embree and rerun threads
         self._conn, child = ctx.Pipe()
@@ -85,25 +89,22 @@ class ProcessStage:
         self.failures = 0
         self._in_a_row = 0
         self._last = None
-        self._oracle: bool | None = None  # known once the worker has made its calibrator
+        self._started = False  # the worker's first message (it starts while the loop builds its world)
 
-    @property
-    def oracle(self) -> bool:
-        """The calibrator's oracle flag; waits for the worker to have started (it starts in the
-        background: the loop builds its world meanwhile)."""
-        if self._oracle is None:
-            reply = self._receive()
-            if reply is None:
-                raise RuntimeError(f"the calibrator process did not start: {self._dead}")
-            kind, value = reply
-            if kind == "error":  # make_calibrator failed there (preflight normally catches it first)
-                self.close()
-                raise value
-            self._oracle, self._last = value
-        return self._oracle
+    def _start(self) -> None:
+        if self._started:
+            return
+        self._started = True
+        reply = self._receive()
+        if reply is None:
+            raise RuntimeError(f"the calibrator process did not start: {self._dead}")
+        kind, value = reply
+        if kind == "error":  # make_calibrator failed there though it did not here
+            raise value
+        self._last = value
 
     def submit(self, delivery: Delivery) -> _Handle:
-        self.oracle  # noqa: B018 (the start handshake comes first on the pipe)
+        self._start()
         while len(self._waiting) >= 2:  # block k % 2 is free once frame k - 2 is answered
             self._waiting.popleft().outcome = self._next_outcome()
         handle = _Handle(self)
@@ -219,7 +220,7 @@ def _worker(conn, spec: _Spec) -> None:
     except Exception as exc:  # noqa: BLE001 (handed to the loop, which raises it)
         conn.send(("error", exc))
         return
-    conn.send(("ready", (bool(feeder.calibrator.oracle), feeder.last)))
+    conn.send(("ready", feeder.last))
     blocks: dict[str, shared_memory.SharedMemory] = {}
     try:
         while True:
