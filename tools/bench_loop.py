@@ -5,7 +5,8 @@ The loop (SUMO + scan + calibrate + score, and recording when on) runs through `
 costs of the same stages:
   SUMO   — `libsumo.simulationStep()` alone for the same steps (no state read-out);
   cast   — one raw embreex `run(output=1)` of the frame's rays on one committed scene with every vehicle
-           at its pose (the physical limit of the ray casting; the BVH build is not charged);
+           at its pose (the physical limit of the ray casting; the BVH build is not charged), the median of
+           7 casts before the loop and 7 after;
   calib  — one numpy range-image comparison of the frame's points (tools/bench_calib.baseline_pass);
   record — (recording on only) the raw scan logged as one rerun Points3D per logged frame.
 ratio = loop wall time / baseline; realtime_factor = simulated seconds / loop wall seconds;
@@ -68,13 +69,11 @@ def _raw_sumo_s(scenario, world) -> float:
         return time.perf_counter() - t0
 
 
-def _raw_frame_costs_s(scenario, world, reps: int = 7) -> tuple[float, float, float, int, int]:
-    """Median raw cast, calib floor and rerun log of one busy frame; also its rays and vehicle count."""
-    import rerun as rr
-
+def _raw_frame(scenario, world):
+    """One busy frame: the scan, the raw scene (static + every vehicle at its pose, BVH built, not charged)
+    and its rays; also the vehicle count."""
     from sim.world.traffic import TrafficSim
     from sim.world.vehicles import place_vehicles, vehicle_templates
-    from tools.bench_calib import baseline_pass
     from tools.bench_raycast import raw_embree_scene
 
     with TrafficSim(scenario, world.network, seed=scenario.seed) as traffic:
@@ -87,25 +86,40 @@ def _raw_frame_costs_s(scenario, world, reps: int = 7) -> tuple[float, float, fl
     dirs = world.lidar.ray_directions_local(R)
     origins = np.zeros_like(dirs)
     scene.run(origins[:1], dirs[:1], output=1)  # BVH build, not charged
-    background = np.full((int(frame.ring.max()) + 1, world.lidar.columns), 200.0, np.float32)
+    return frame, scene, origins, dirs, len(after)
+
+
+def _raw_cast_samples_s(scene, origins, dirs, reps: int = 7) -> list[float]:
+    """Times of `reps` raw casts of the frame's rays, seconds."""
+    samples = []
+    for _ in range(reps):
+        t0 = time.perf_counter()
+        scene.run(origins, dirs, output=1)
+        samples.append(time.perf_counter() - t0)
+    return samples
+
+
+def _raw_calib_record_s(frame, columns: int, reps: int = 7) -> tuple[float, float]:
+    """Median calib floor and rerun log of the frame, seconds."""
+    import rerun as rr
+
+    from tools.bench_calib import baseline_pass
+
+    background = np.full((int(frame.ring.max()) + 1, columns), 200.0, np.float32)
     rec = rr.RecordingStream("roadcal-bench", send_properties=False)
     with tempfile.TemporaryDirectory() as tmp:
         rec.save(str(Path(tmp) / "raw.rrd"))
-        cast, calib, record = [], [], []
+        calib, record = [], []
         for _ in range(reps):
-            t0 = time.perf_counter()
-            scene.run(origins, dirs, output=1)
             t1 = time.perf_counter()
             baseline_pass(frame.points_sensor, frame.ring, background)
             t2 = time.perf_counter()
             rec.log("scan", rr.Points3D(frame.points_sensor))
-            t3 = time.perf_counter()
-            cast.append(t1 - t0)
             calib.append(t2 - t1)
-            record.append(t3 - t2)
+            record.append(time.perf_counter() - t2)
         rec.flush()
         rec.disconnect()
-    return (float(np.median(cast)), float(np.median(calib)), float(np.median(record)), len(dirs), len(after))
+    return float(np.median(calib)), float(np.median(record))
 
 
 def bench_case(name: str, scenario, rrd: bool, runs_in: str = "thread") -> dict:
@@ -115,15 +129,19 @@ def bench_case(name: str, scenario, rrd: bool, runs_in: str = "thread") -> dict:
     scenario = with_overrides(scenario, **{"output.rrd": rrd, "calibrator.runs_in": runs_in})
     world = build_world(scenario, seeds(scenario.seed))
     sumo_s = _raw_sumo_s(scenario, world)
-    cast_s, calib_s, record_s, rays, vehicles = _raw_frame_costs_s(scenario, world)
+    frame, raw_scene, origins, dirs, vehicles = _raw_frame(scenario, world)
     world.lidar.close()
+    cast_samples = _raw_cast_samples_s(raw_scene, origins, dirs)
+    calib_s, record_s = _raw_calib_record_s(frame, world.lidar.columns)
     with tempfile.TemporaryDirectory() as tmp:
         result = run_scenario(scenario, Path(tmp), progress=False)
+    # the raw cast is timed before and after the loop: the machine's load may change during it
+    cast_s = float(np.median(cast_samples + _raw_cast_samples_s(raw_scene, origins, dirs)))
     s = result.summary
     frames = s["frames"]
     logged = -(-frames // scenario.output.rrd_every_n_frames) if rrd else 0
     baseline_s = sumo_s + frames * (cast_s + calib_s) + logged * record_s
-    return {"case": f"{name}, recording {'on' if rrd else 'off'}", "frames": frames, "rays": rays,
+    return {"case": f"{name}, recording {'on' if rrd else 'off'}", "frames": frames, "rays": len(dirs),
             "vehicles_on_road": vehicles, "sim_s": s["sim_duration_s"], "loop_s": s["wall_s"],
             "realtime_factor": s["realtime_factor"], "stage_s": s["stage_wall_s"],
             "raw_cast_ms": round(cast_s * 1e3, 2),
