@@ -1,8 +1,10 @@
 """Fused per-ray passes of a LiDAR frame (numba): one loop each where numpy made several passes.
 
-Every kernel repeats numpy's float operations in numpy's order and precision (float32 where the numpy code
-was float32, products and sums left to right), so a frame is bit-identical to the numpy formulation it
-replaced. `cache=True`: compiled once per machine into __pycache__ (a cold process compiles in ~seconds).
+The kernels that compute a frame's values repeat numpy's float operations in numpy's order and precision
+(float32 where the numpy code was float32, products and sums left to right), so a frame is bit-identical to
+the numpy formulation they replaced; cone_spans and the box test of template_rays only choose which rays are
+cast, with margins (a ray they drop cannot hit the vehicle), so their rounding does not reach the frame.
+`cache=True`: compiled once per checkout into __pycache__ (a cold process compiles them in ~3 s).
 
 Ray index k = column · beams + ring (sim/sensor/lidar.py). Vehicle candidates: a ray k of a (slice,
 vehicle) pair p, moved into the pair's template frame; a pair's rays are runs of columns per ring ("spans").
