@@ -1,6 +1,7 @@
 """`roadcal bench calib`: frames per second of the calibrator's `update` on OS1-128 2048×10 frames
 (262,144 rays, ~40 moving vehicles), one core, against a plain numpy pass over the same points in the
-same run (one range-image comparison: range, azimuth, column, compare with a background image).
+same run (one range-image comparison: range, azimuth, column, compare with a background image), the two
+timed in turn frame by frame.
 
 The headline frames are the simulator's (`sim-…` cases: the loop bench's busy scenario — OS1-128 2048×10
 over a 3+3-lane two-way road at 4000 veh/h per direction, real SUMO traffic, the Embree scan with noise),
@@ -248,15 +249,21 @@ def run_case(name: str, frames: int, seed: int = 7, calibrator: str | None = Non
         scans = [road.frame(0.1 * k, vehicles) for k in range(warm + frames)]
     for scan in scans[:warm]:  # learning the background is not the steady state
         cal.update(scan)
-    t0 = time.perf_counter()
-    for scan in scans[warm:]:
-        est = cal.update(scan)
-    t_cal = (time.perf_counter() - t0) / frames
     bg = np.full((beams, columns), np.inf, np.float32)
-    t0 = time.perf_counter()
-    for scan in scans[warm:]:
-        baseline_pass(scan.points, scan.ring, bg)
-    t_base = (time.perf_counter() - t0) / frames
+    # the two interleaved frame by frame, so that a busy machine slows both alike; the baseline takes the
+    # frame half the stream away, not yet in cache, as the calibrator's is
+    timed = scans[warm:]
+    t_cal = t_base = 0.0
+    for k, scan in enumerate(timed):
+        t0 = time.perf_counter()
+        est = cal.update(scan)
+        t1 = time.perf_counter()
+        other = timed[(k + frames // 2) % frames]
+        baseline_pass(other.points, other.ring, bg)
+        t2 = time.perf_counter()
+        t_cal += t1 - t0
+        t_base += t2 - t1
+    t_cal, t_base = t_cal / frames, t_base / frames
     in_view = [int(np.unique(s.instance[s.instance >= 0]).size) for s in scans[warm:]]
     if os.environ.get("ROADCAL_PROFILE"):
         import cProfile
