@@ -71,7 +71,7 @@ class RangeBackground:
         return fg, changed
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _max_into(flat, index, value):
     """flat[index] = max(flat[index], value) over repeated indices, skipping index < 0 (in place)."""
     for i in range(index.size):
@@ -80,7 +80,7 @@ def _max_into(flat, index, value):
             flat[k] = value[i]
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _compare(pixel, range_m, thr_flat, bg_flat, margin):
     """fg = range_m < thr[pixel]; farther = range_m > bg[pixel] + margin (float32 sum), over the points
     with a pixel. Returns (fg (n,) bool, indices of the farther points (k,) int64, points with a pixel)."""
@@ -102,7 +102,7 @@ def _compare(pixel, range_m, thr_flat, bg_flat, margin):
     return fg, farther[:n_far], n_valid
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _heal(bg, thr, pixel, range_m, farther, margin):
     """bg[pixel[farther]] = range_m[farther] (the last point of a pixel wins, as numpy's assignment), then
     the threshold of every column next to a healed pixel, as _refresh_threshold computes it."""
@@ -118,7 +118,7 @@ def _heal(bg, thr, pixel, range_m, farther, margin):
             thr[r, cc] = nb - margin
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _seen(range_m):
     """A pixel never hit while learning (-inf) counts as infinitely far: nothing is nearer than it."""
     return range_m if np.isfinite(range_m) else np.float32(np.inf)

@@ -56,7 +56,7 @@ def cluster_points(points: np.ndarray, voxel_m: float, axes: np.ndarray | None =
     return _components(key, np.argsort(key), offsets)
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _voxel_keys(coords, size):
     """(key (n,) int64, dims (3,) int64): voxel key (vx * dims[1] + vy) * dims[2] + vz of each point, the
     voxel indices shifted to start at 1 (a -1 neighbour offset never wraps), and the grid's extent + 2.
@@ -79,7 +79,7 @@ def _voxel_keys(coords, size):
     return key, dims
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _components(key, order, offsets):
     """(n,) int64 component of each point: voxels (distinct keys) joined when their keys differ by one of
     the forward neighbour offsets, components numbered by their lowest voxel key (scipy's order over the
@@ -119,7 +119,7 @@ def _components(key, order, offsets):
     return label[voxel]
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _root(parent, i):
     while parent[i] != i:
         parent[i] = parent[parent[i]]  # path halving
@@ -244,7 +244,7 @@ def _by_label(labels: np.ndarray) -> np.ndarray:
     return _counting_sort(labels, top + 1)
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _counting_sort(labels, n_labels):
     start = np.zeros(n_labels + 1, np.int64)
     for lab in labels:
@@ -261,7 +261,7 @@ def _counting_sort(labels, n_labels):
     return order
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _horizontally_nearest(p, p_n, normal, starts):
     """(m,) index of the first point of each segment [starts[k], starts[k+1]) with the least squared
     horizontal distance |p - (p·n) n|² (p_n = p·n). p (n, 3) float64."""
@@ -281,7 +281,7 @@ def _horizontally_nearest(p, p_n, normal, starts):
     return out
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _along_and_q(p, uc, wc, sign, seg):
     """Per point: along = p · uc[seg] and q = (p · wc[seg]) sign[seg].
     p (n, 3) float64; uc, wc (m, 3) per cluster; sign (m,); seg (n,) cluster of each point."""
@@ -295,14 +295,14 @@ def _along_and_q(p, uc, wc, sign, seg):
     return along, q
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _dot3(a0, a1, a2, b0, b1, b2):
     """a · b in float64 as numpy's einsum("ij,ij->i") sums three terms (its SIMD pairs the outer two), so
     the tracked points stay those of the numpy code this replaced, to the bit."""
     return (a0 * b0 + a2 * b2) + a1 * b1
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _band_middle(q, starts, band_m):
     """Per segment [starts[k], starts[k+1]) of q: the two middle values (equal for an odd count) of the
     values within band_m of the segment's minimum (q <= min + band_m), i.e. the median's two halves."""

@@ -4,6 +4,10 @@ Per frame: clean → range image → background/foreground → road plane (every
 tracked points → tracks; finished tracks come out RTS-smoothed (calib.tracking). What a calibrator makes
 of the tracks (its direction statistics, its road model) is its own; it hands its current in-plane
 travel direction back in, which aligns the clustering voxels and picks the near-side tracked point.
+
+The per-point passes are numba kernels (here and in calib.background, .rangeimage, .detection, .ground):
+compiled on first use and cached beside the sources (`cache=True`), releasing the GIL while they run (the
+loop scans and scores on other threads meanwhile), and bit-identical to the numpy they replaced.
 """
 
 from __future__ import annotations
@@ -227,7 +231,7 @@ class Frontend:
         )
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _range_sq_kept(points, time, min_r2, max_r2):
     """r2 = |p|² in float32 (the x² + y² + z² order of numpy's einsum), keep = finite point and time within
     [min_r2, max_r2] (float32 bounds, as numpy compares a float32 array with a Python float).

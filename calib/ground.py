@@ -72,7 +72,7 @@ def ransac_plane(
     return _finish(points, nrm[best], float(d[best]), threshold_m, cos_tilt)
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _inlier_counts(dist, d, threshold_m):
     """(K,) int64: per column k, the rows with |dist[i, k] + d[k]| < threshold_m; dist (n, K) float64."""
     counts = np.zeros(dist.shape[1], np.int64)

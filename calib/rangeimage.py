@@ -102,7 +102,7 @@ def pixel_index(points: np.ndarray, range_m: np.ndarray, ring: np.ndarray | None
                          columns.columns, n_rings)
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _pixel_kernel(points, range_m, az_raw, ring, lut, phase, inv_step, columns, n_rings):
     n = points.shape[0]
     pixel = np.empty(n, np.int64)
