@@ -79,7 +79,7 @@ class ColumnModel:
         self.phase = (np.arctan2(self._cs[:, 1], self._cs[:, 0]) / self.columns).astype(np.float32)
 
     def column(self, az: np.ndarray, ring: np.ndarray) -> np.ndarray:
-        """(n,) int32 column index."""
+        """(n,) int32 column index (the frontend computes it with pixel_index, the same in one pass)."""
         c = np.rint((az - self.phase[ring]) * (1.0 / self.step)).astype(np.int32)
         c %= self.columns
         return c

@@ -226,9 +226,9 @@ class _Feed:
     finished frames (metrics rows, positioning, the recording, exported frames)."""
 
     def __init__(self, scenario: Scenario, out: Path, world: World, progress: Progress | None,
-                 stream_url: str | None = None, stage=None) -> None:
+                 stream_url: str | None, stage) -> None:
         self.scenario, self.out, self.world, self.bar = scenario, out, world, progress
-        self.stage = stage if stage is not None else calibrator_stage(scenario)
+        self.stage = stage  # calibrator_stage(scenario)
         self.oracle = self.stage.oracle  # the oracle (ablation) mode alone gets true instance labels
         out.mkdir(parents=True, exist_ok=True)
         (out / "scenario.toml").write_text(to_toml(with_absolute_paths(scenario)), encoding="utf-8")
@@ -339,8 +339,8 @@ def _run(targets: Sequence[tuple[Scenario, Path | None]], progress: bool, stop: 
     faults = FaultInjector(scenario.events, frame_period_s, rng["faults"])
     clock = StageClock()  # restarted once SUMO runs; this one only times a failed start
     finished = False
-    # Each calibrator runs on its own thread, one frame behind: frame k is calibrated while SUMO steps and
-    # the LiDAR scans frame k+1 (both release the GIL in numpy and Embree).
+    # Each calibrator runs on its own thread (or process), one frame behind: frame k is calibrated while
+    # SUMO steps and the LiDAR scans frame k+1 (both release the GIL in numpy and Embree).
     active = list(feeds)  # a feed whose calibrator kept failing stops; the others go on
     try:
         with TrafficSim(scenario, world.network, seed=scenario.seed) as traffic:
