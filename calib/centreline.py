@@ -23,9 +23,11 @@ from calib.directions import DirectionStats, track_direction
 from calib.frame import euler_rpy_deg, road_frame
 from calib.frontend import Frontend
 from calib.params import CentrelineParams
-from calib.roadmodel import CorridorPlane, RoadModel
+from calib.roadmodel import RoadModel
+from calib.roadsurface import RoadSurface
 
 MOUNT_CHANGE = "mount change detected"
+SURFACE_WINDOW_M = 30.0  # [m] along the road: the surface is a local model of the station's neighbourhood
 
 
 class Centreline:
@@ -41,11 +43,12 @@ class Centreline:
         p = self.params
         self._front = Frontend(p)
         self._dirs = DirectionStats(p.min_vehicles, p.dir_gate_deg)
+        self._straight: deque = deque(maxlen=self._dirs.keep_last)  # per entry of _dirs.recent: a straight drive
         self._road = RoadModel(p.road_max_tracks, window_m=p.road_window_m, reject_m=p.road_reject_m,
                                min_gen_tracks=p.road_min_gen_tracks)
         self._fit = None
         self._fitted = 0
-        self._surface = CorridorPlane(seed=p.seed)
+        self._surface = RoadSurface(seed=p.seed)
         self._gen_stamps: list[float] = []  # when the road model reached generation 1, 2 (see _track_gen)
         self._trajectories: deque = deque(maxlen=5)
         self._bends: deque = deque(maxlen=15)  # curvature sign of recent tracks (0 = straight)
@@ -62,6 +65,7 @@ class Centreline:
 
     def _restart(self) -> None:
         self._dirs.reset()
+        self._straight.clear()
         self._bends.clear()
         self._road.reset()
         self._fit = None
@@ -117,7 +121,7 @@ class Centreline:
                 self._gen_stamps.append(fr.stamp)
         if fr.ground_points is not None and self._fit is not None and ground.normal is not None:
             self._surface.add(fr.ground_points, self._fit, ground.normal, ground.d,
-                              self._road.lateral_band(self._fit, 0.5), self.params.road_window_m)
+                              self._road.surface_band(self._fit), SURFACE_WINDOW_M)
         return self._estimate(fr, events)
 
     def _finish_vehicle(self, trk, events: list[str]) -> bool:
@@ -136,7 +140,7 @@ class Centreline:
         smooth = min(vd.rms_m, vd.curve_rms_m) <= p.road_track_rms_m  # a lane change is neither line nor arc
         if (trk.mode == "near_side" and x is not None and smooth
                 and abs(vd.direction @ x) >= np.cos(np.radians(p.road_max_angle_deg))):
-            self._road.add(trk.positions, self._track_gen(float(trk.times[0])))
+            self._road.add(trk.positions, trk.times, self._track_gen(float(trk.times[0])))
             self._fitted += 1
             added = True
         # the road bends when most recent vehicles drive curved paths (an S-bend gives both signs); a
@@ -152,10 +156,14 @@ class Centreline:
         else:
             return added  # neither (a lane change): its direction is not the road's
         self._dirs.add(vd, trk.gen, normal, direction)
-        # a run of same-sign residuals beyond bump_dir_deg: the sensor turned about the road normal
+        self._straight.append(direction is vd.direction)
+        # a run of same-sign residuals beyond bump_dir_deg: the sensor turned about the road normal. Only
+        # straight drives vote: the chords and circle tangents of curved tracks on a bend's entry or exit
+        # all miss the station's tangent the same way, like a turned sensor
         if self._dirs.count >= p.min_vehicles:
             last = list(self._dirs.recent)[-p.bump_window:]
-            res = np.array([e[2] if e[2] is not None else 0.0 for e in last])
+            straight = list(self._straight)[-len(last):]
+            res = np.array([e[2] if e[2] is not None and ok else 0.0 for e, ok in zip(last, straight)])
             for sign in (1.0, -1.0):
                 votes = [e for e, r in zip(last, res) if sign * r > p.bump_dir_deg]
                 vote_res = np.array([e[2] for e in votes])
@@ -165,6 +173,7 @@ class Centreline:
                     events.append(MOUNT_CHANGE)
                     self._mount_changed()
                     self._dirs.reseed(votes)
+                    self._straight.extend([True] * len(self._dirs.recent))
                     return False
         return added
 
@@ -173,8 +182,10 @@ class Centreline:
         x = self._x()
         ground = self._front.ground
         normal = ground.normal
-        if normal is not None and self._surface.normal is not None:
-            normal = self._surface.normal  # the carriageway's own surface, not every plane the sensor sees
+        lane_m = self._road.reference_offset_m(self._fit) if self._fit is not None and self._surface.ready else None
+        if lane_m is not None:
+            # the carriageway's own surface at the reference lane's station, not every plane the sensor sees
+            normal = self._surface.normal_at(lane_m * self._fit.y)
         if x is not None and normal is not None:
             self._R = road_frame(x, normal, x_in_plane=True)  # the road's forward direction lies in its surface
             self._has_estimate = True

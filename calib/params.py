@@ -43,6 +43,7 @@ class Wen2023Params:
     max_misses: int = _p(3, 0, 1000)  # frames without a detection before a track ends
     min_hits: int = _p(3, 1, 100000)  # detections before a track is confirmed
     max_track_steps: int = _p(1500, 10, 1000000)  # history bound of one track (oldest dropped)
+    near_side_curved: bool = _p(False)  # off-side measurements judged against a quadratic, not the track's line
     # direction statistics
     min_track_span_m: float = _p(20.0, 0.1, 10000.0)  # [m] shorter (or stationary) tracks are not fitted
     min_track_detections: int = _p(5, 3, 100000)  # measurements a fitted track must have
@@ -106,6 +107,7 @@ class CentrelineParams(Wen2023Params):
     """The shared stages' keys plus those of the road model (calib.centreline)."""
 
     side_band_m: float = _p(0.15, 0.0, 2.0)  # [m] (the paper's tracked point: the extreme, 0)
+    near_side_curved: bool = _p(True)  # (bends: a line drops an arc's ends or middle)
     own_heading: bool = _p(False)  # near side across the road model's local direction (bends), not the overall X
     straightness_max_m: float = _p(0.1, 0.001, 100.0)  # [m] RMS residual off the road model; lane changers fail it
     dir_gate_deg: float = _p(2.0, 0.01, 90.0)  # [deg] directions farther from the estimate are outliers

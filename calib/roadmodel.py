@@ -24,7 +24,6 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from calib.ground import ransac_plane
 
 
 @dataclass(frozen=True)
@@ -70,6 +69,60 @@ class RoadFit:
         return t / np.linalg.norm(t, axis=1, keepdims=True)
 
 
+def _join_across_station(tracks: list[tuple[np.ndarray, np.ndarray, np.ndarray]], time_tol_s: float = 0.35,
+                         lateral_tol_m: float = 1.0) -> list[list[int]]:
+    """Groups of indices into tracks [(s, l, t)], each one vehicle: a track that ends before the station
+    and one that starts beyond it in the same direction, where their speeds bring the first there in
+    time (within time_tol_s) and on its line (within lateral_tol_m: across the gap the lateral position
+    moves by the mean of the two end slopes times the gap, exact for a constant curvature); greedy, best
+    timing first."""
+    ends = [_end_motion(s, l, t) for s, l, t in tracks]
+    cand = []
+    for i, (s, l, t) in enumerate(tracks):
+        v, _, slope_out = ends[i]
+        if abs(v) < 1.0 or np.sign(s[-1]) == np.sign(v):
+            continue  # not heading into the station from its own side
+        for j, (sj, lj, tj) in enumerate(tracks):
+            vj, slope_in, _ = ends[j]
+            if j == i or np.sign(vj) != np.sign(v) or np.sign(sj[0]) != np.sign(v) or tj[0] <= t[-1]:
+                continue
+            gap_m = sj[0] - s[-1]
+            late = (tj[0] - t[-1]) - gap_m / (0.5 * (v + vj))
+            lateral = lj[0] - l[-1] - 0.5 * (slope_out + slope_in) * gap_m
+            if abs(late) <= time_tol_s and abs(lateral) <= lateral_tol_m:
+                cand.append((abs(late), i, j))
+    partner: dict[int, int] = {}
+    taken: set[int] = set()
+    for _, i, j in sorted(cand):
+        if i not in partner and j not in taken:
+            partner[i] = j
+            taken.add(j)
+    return [[i, partner[i]] if i in partner else [i] for i in range(len(tracks)) if i not in taken]
+
+
+def _end_motion(s: np.ndarray, l: np.ndarray, t: np.ndarray, part: float = 0.3) -> tuple[float, float, float]:
+    """A track's mean speed along s (m/s, signed) and its lateral slopes dl/ds over the first and the last
+    `part` of its length."""
+    dur = t[-1] - t[0]
+    v = (s[-1] - s[0]) / dur if dur > 0 else 0.0
+    k = max(int(round(part * s.size)), 2)
+
+    def slope(a: np.ndarray, b: np.ndarray) -> float:
+        ds = a[-1] - a[0]
+        return float((b[-1] - b[0]) / ds) if ds != 0 else 0.0
+
+    return v, slope(s[:k], l[:k]), slope(s[-k:], l[-k:])
+
+
+def _merge(tracks, group: list[int]) -> tuple[np.ndarray, np.ndarray]:
+    """(s, l) of the tracks of one group, concatenated."""
+    return (np.concatenate([tracks[i][0] for i in group]), np.concatenate([tracks[i][1] for i in group]))
+
+
+def _merged(tracks, groups: list[list[int]], keep: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
+    return [_merge(tracks, g) for g, k in zip(groups, keep) if k]
+
+
 def _design(s: np.ndarray, lbar: np.ndarray, s0: float = 0.0) -> np.ndarray:
     """(n, 8) basis columns of the shape at along-road s (n,) metres for trajectories of mean offset lbar;
     s0 : where the curvature may jump (an inflection), metres along the road."""
@@ -85,6 +138,7 @@ def _slope_row(lbar: float, s0: float) -> np.ndarray:
 
 
 _KINK = (3, 4)  # the columns that carry s0
+_ACROSS = (2, 4, 6)  # the columns that vary with a lane's offset
 
 
 class RoadModel:
@@ -99,48 +153,77 @@ class RoadModel:
         self.window_m = window_m
         self.reject_m = reject_m
         self.tracks: deque = deque(maxlen=max_tracks)
+        self.times: deque = deque(maxlen=max_tracks)
         self.gens: deque = deque(maxlen=max_tracks)
 
     def reset(self) -> None:
         self.tracks.clear()
+        self.times.clear()
         self.gens.clear()
 
-    def add(self, positions: np.ndarray, gen: int = 0) -> None:
-        """Keep one trajectory: positions (m, 3) float64 sensor frame, metres (thinned evenly); gen : the
-        generation of the estimate it was tracked with (the fit uses the newest with enough tracks)."""
+    def add(self, positions: np.ndarray, times: np.ndarray, gen: int = 0) -> None:
+        """Keep one trajectory: positions (m, 3) float64 sensor frame, metres, at times (m,) seconds
+        (thinned evenly); gen : the generation of the estimate it was tracked with (the fit uses the
+        newest with enough tracks)."""
         m = positions.shape[0]
         k = self.points_per_track
         idx = np.unique(np.linspace(0, m - 1, min(m, k)).round().astype(np.int64))
         self.tracks.append(np.ascontiguousarray(positions[idx]))
+        self.times.append(np.asarray(times, dtype=np.float64)[idx].copy())
         self.gens.append(int(gen))
 
     def count_gen(self, gen: int) -> int:
         """Kept trajectories of generation `gen` or newer."""
         return sum(1 for g in self.gens if g >= gen)
 
-    def _current(self) -> list[np.ndarray]:
-        """The kept trajectories of the newest generation that has min_gen_tracks of them (and newer)."""
+    def _current(self) -> list[tuple[np.ndarray, np.ndarray]]:
+        """(positions, times) of the kept trajectories of the newest generation that has min_gen_tracks
+        of them (and newer)."""
+        kept = list(zip(self.tracks, self.times))
         for g in sorted(set(self.gens), reverse=True):
             if self.count_gen(g) >= self.min_gen_tracks:
-                return [p for p, k in zip(self.tracks, self.gens) if k >= g]
-        return list(self.tracks)
+                return [pt for pt, k in zip(kept, self.gens) if k >= g]
+        return kept
 
-    def lateral_band(self, fit: RoadFit, margin_m: float = 1.5) -> tuple[float, float] | None:
-        """(lo, hi) lateral offsets from the fitted shape, metres, spanned by the kept trajectories that
-        travel along +X (the carriageway the road frame belongs to), widened by margin_m; None without any."""
+    def surface_band(self, fit: RoadFit, inward_m: float = 0.3, outward_m: float = 1.5) -> tuple[float, float] | None:
+        """(lo, hi) lateral offsets from the fitted shape, metres, of the road surface under the +X lanes:
+        from the nearest lane's tracked near side (the vehicles' sensor-facing side) inward_m into the
+        lane, to the farthest lane's near side plus outward_m (the vehicles' width lies beyond their near
+        side). The verge between the sensor and the road stays out even where the shape is a few
+        decimetres off; None without a lane."""
+        lanes = self._lanes(fit)
+        if lanes is None:
+            return None
+        away = float(np.sign(np.median(lanes))) or 1.0  # lanes lie on this side of the sensor's foot
+        near, far = (lanes.min(), lanes.max()) if away > 0 else (lanes.max(), lanes.min())
+        a, b = near + away * inward_m, far + away * outward_m
+        return float(min(a, b)), float(max(a, b))
+
+    def _lanes(self, fit: RoadFit) -> np.ndarray | None:
+        """Median offsets of the +X trajectories that share a lane with several others, or None."""
         offs = np.array([float(np.median(fit.offset(p))) for p in self.tracks if (p[-1] - p[0]) @ fit.x > 0])
-        # a lane is where several drove: a stray track (a pedestrian, clutter, a wrong association) is not
+        if not offs.size:
+            return None
         near = np.abs(offs[:, None] - offs[None, :]) <= 1.0
         lanes = offs[near.sum(axis=1) >= max(3, 0.05 * offs.size)]
-        if not lanes.size:
+        return lanes if lanes.size else None
+
+    def reference_offset_m(self, fit: RoadFit, half_width_m: float = 0.9) -> float | None:
+        """Lateral offset from the fitted shape, metres (+ left), of the reference lane's centre: the
+        rightmost lane of the +X traffic (SUMO's lane 0, the default `road.reference_lane`). Its tracked
+        near side is the side facing the sensor, about half a car's width from the centre; None without
+        a lane."""
+        lanes = self._lanes(fit)
+        if lanes is None:
             return None
-        return float(lanes.min()) - margin_m, float(lanes.max()) + margin_m
+        right = float(lanes.min())
+        return right + np.sign(right) * half_width_m
 
     def _frame_coords(self, x: np.ndarray, normal: np.ndarray):
-        """Each kept trajectory in the frame (x, n × x, n) at the sensor's foot: lists of s, l arrays."""
+        """Each kept trajectory in the frame (x, n × x, n) at the sensor's foot: lists of (s, l, t) arrays."""
         y = np.cross(normal, x)
         y /= np.linalg.norm(y)
-        return [(p @ x, p @ y) for p in self._current()], y
+        return [(p @ x, p @ y, t) for p, t in self._current()], y
 
     def fit(self, x: np.ndarray, normal: np.ndarray, iterations: int = 3) -> RoadFit | None:
         """The centreline's tangent at the station, starting from the in-plane direction x (3,) unit;
@@ -159,26 +242,37 @@ class RoadModel:
         coords, y = self._frame_coords(x, normal)
         w = self.window_m
         sel = []
-        for s, l in coords:
+        for s, l, t in coords:
             m = np.abs(s) <= w
             if np.count_nonzero(m) >= 4 and np.ptp(s[m]) >= 10.0:
-                sel.append((s[m], l[m]))
+                sel.append((s[m], l[m], t[m]))
         if len(sel) < 3:
             return None
-        keep = np.ones(len(sel), bool)
-        for _ in range(3):
-            res = self._solve([t for t, k in zip(sel, keep) if k])
+        # a vehicle lost in the blind zone and found again beyond it: one driver's line, one offset, which
+        # ties the two sides' lateral positions together across the zone
+        groups = _join_across_station(sel)
+        keep = np.ones(len(groups), bool)
+        for _ in range(4):
+            res = self._solve(_merged(sel, groups, keep))
             if res is None:
                 return None
             coef, s0 = res[0], res[4]
-            rms = np.array([self._track_rms(s, l, coef, s0) for s, l in sel])
+            rms = np.array([self._track_rms(*_merge(sel, g), coef, s0) for g in groups])
             # the scale from the better-fitting quarter: lane changers may be many, and must not set it
             limit = max(self.reject_m, 4.0 * float(np.percentile(rms[keep], 25)))
             new = rms <= limit
+            # a joined pair that misfits may be a wrong match: its halves are judged on their own
+            bad = {k for k, g in enumerate(groups) if len(g) > 1 and not new[k]}
+            if bad:
+                kept = [k for k in range(len(groups)) if k not in bad]
+                halves = [[i] for k in sorted(bad) for i in groups[k]]
+                groups = [groups[k] for k in kept] + halves
+                keep = np.concatenate([new[kept], np.ones(len(halves), bool)])
+                continue
             if np.count_nonzero(new) < 3 or np.array_equal(new, keep):
                 break
             keep = new
-        res = self._solve([t for t, k in zip(sel, keep) if k])
+        res = self._solve(_merged(sel, groups, keep))
         if res is None:
             return None
         coef, slope, sigma, resid, s0, used = res
@@ -223,10 +317,15 @@ class RoadModel:
         best = self._ls(Phi / scale, L, owner, n, cols)
         if best is None:
             return None
-        while len(cols) < Phi.shape[1]:
+        # a shape term per two trajectories beyond the first two, and terms that vary across the road only
+        # over several lanes' worth of trajectories: a few tracks must not carry a shape that swings the
+        # tangent
+        max_cols = 1 + max(0, (n - 2) // 2)
+        across = n >= 8 and np.ptp(lbars) >= 2.5
+        while len(cols) < min(Phi.shape[1], max_cols):
             trials = []
             for c in range(Phi.shape[1]):
-                if c not in cols:
+                if c not in cols and (across or c not in _ACROSS):
                     res = self._ls(Phi / scale, L, owner, n, cols + [c])
                     if res is not None:
                         coef, cov, _ = res
@@ -273,49 +372,3 @@ class RoadModel:
         np.add.at(G, owner, B * r[:, None])
         cov = Minv @ (G.T @ G) @ Minv * (n / max(n - len(cols), 1))
         return coef, cov, r
-
-
-class CorridorPlane:
-    """The road normal from ground points under the traffic: background points near the RANSAC plane
-    (±height_m), within the window along the road and inside the lateral band the trajectories occupy,
-    accumulated as running scatter sums (bounded). Embankments, verges and a crown beside the
-    carriageway then do not tilt it."""
-
-    def __init__(self, height_m: float = 0.15, min_points: int = 400, inlier_m: float = 0.03, seed: int = 0) -> None:
-        self.height_m = height_m
-        self.min_points = min_points
-        self.inlier_m = inlier_m
-        self.rng = np.random.default_rng(seed)
-        self.reset()
-
-    def reset(self) -> None:
-        self._n, self._s, self._ss = 0, np.zeros(3), np.zeros((3, 3))
-        self.normal: np.ndarray | None = None
-
-    def add(self, points: np.ndarray, fit: RoadFit, normal: np.ndarray, d: float,
-            band: tuple[float, float] | None, window_m: float) -> None:
-        """points (k, 3) float64 sensor frame; fit : the road model's (its shape bends the corridor);
-        normal (3,) unit, d : the RANSAC plane; band : (lo, hi) lateral offsets of the traffic from the
-        fitted shape, metres, or None."""
-        if band is None:
-            return
-        s, h = points @ fit.x, points @ normal + d
-        l = fit.offset(points)
-        m = (np.abs(h) < self.height_m) & (np.abs(s) <= window_m) & (l >= band[0]) & (l <= band[1])
-        q = points[m]
-        if q.shape[0] < 10:
-            return
-        # the corridor's own plane: a verge or terrain step beside the road, inside ±height_m of a tilted
-        # RANSAC plane, must not join it
-        plane = ransac_plane(q, 50, self.inlier_m, 45.0, self.rng)
-        if plane is None:
-            return
-        q = q[plane.inliers]
-        self._n += q.shape[0]
-        self._s += q.sum(axis=0)
-        self._ss += q.T @ q
-        if self._n >= self.min_points:
-            c = self._s / self._n
-            _, vec = np.linalg.eigh(self._ss / self._n - np.outer(c, c))
-            nrm = vec[:, 0]
-            self.normal = nrm if nrm @ normal >= 0 else -nrm

@@ -142,7 +142,7 @@ class Track:
         whole = ~np.array(self.cut)
         if np.count_nonzero(whole) >= 3:
             zs, ts = zs[whole], ts[whole]
-        keep = near_side_inliers(zs)
+        keep = near_side_inliers(zs, curved=self.params.near_side_curved)
         zs, ts = zs[keep], ts[keep]
         accel_var = self.params.accel_sigma_mps2**2
         n = zs.shape[0]
@@ -159,14 +159,15 @@ class Track:
         return FinishedTrack(self.id, xs[:, :3], xs[:, 3:], ts, self.mode, self.gen)
 
 
-def near_side_inliers(zs: np.ndarray, iterations: int = 3) -> np.ndarray:
+def near_side_inliers(zs: np.ndarray, iterations: int = 3, curved: bool = False) -> np.ndarray:
     """(m,) bool: measurements on the track's near-side line.
 
     When a frame samples no point of a vehicle's near side (far away, sparse columns), its tracked point
     falls on the front/rear face or the roof: always farther from the sensor, never nearer. So the line is
     fitted to the lower envelope: measurements farther out than median + 2 robust sigmas (+1 cm) of the
     outward residuals are dropped, three times.
-    zs : (m, 3) float64 tracked points, sensor frame, metres.
+    zs : (m, 3) float64 tracked points, sensor frame, metres; curved : residuals from a quadratic along
+    the track instead of its line (needs ≥ 5 measurements).
     """
     keep = np.ones(zs.shape[0], bool)
     if zs.shape[0] < 5:
@@ -179,7 +180,12 @@ def near_side_inliers(zs: np.ndarray, iterations: int = 3) -> np.ndarray:
         off = rel - np.outer(rel @ u, u)
         w = c - (c @ u) * u  # from the sensor's foot towards the line
         w = w / max(np.linalg.norm(w), 1e-9)
-        r = off @ w  # outward residual, metres
+        r = off @ w  # outward distance from the line, metres
+        if curved:
+            # a vehicle on a bend drives an arc: the outward residual is from the quadratic through the
+            # kept measurements, not from their chord (which would drop a bend's ends or its middle)
+            a = rel @ u
+            r = r - np.polyval(np.polyfit(a[keep], r[keep], 2), a)
         med = np.median(r[keep])
         sig = 1.4826 * np.median(np.abs(r[keep] - med))
         new = r <= med + 2.0 * sig + 0.01

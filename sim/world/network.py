@@ -130,6 +130,15 @@ class Network:
             if s[k] - h_prev <= station_m <= s[k] + h_next:
                 w = (station_m - (s[k] - h_prev)) / (h_prev + h_next)
                 x = (1.0 - w) * directions[k - 1] + w * directions[k]
+        # before the middle of a lane's first segment or after the middle of its last one, a sampled curve
+        # (both end segments shorter than 2 BLEND_M) continues the midpoint-to-midpoint blend outwards: the
+        # chord of the first segment of an arc is half a segment's turn off its tangent at the lane's start
+        # (0.125 deg on a bend sampled every 0.25 deg); long OSM segments keep their own direction
+        for end, a, b in ((0, 0, 1), (-1, -1, -2)):
+            if len(seg_len) >= 2 and max(seg_len[a], seg_len[b]) <= 2.0 * BLEND_M:
+                beyond = (seg_len[a] / 2.0 - station_m) if end == 0 else (station_m - (s[-1] - seg_len[a] / 2.0))
+                if beyond > 0.0:
+                    x = directions[a] + (directions[a] - directions[b]) * beyond / ((seg_len[a] + seg_len[b]) / 2.0)
         x = x / np.linalg.norm(x)
         up = np.array([0.0, 0.0, 1.0])
         if self.section is not None and self.section.has_cross_slope:
