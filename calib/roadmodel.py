@@ -139,6 +139,8 @@ def _slope_row(lbar: float, s0: float) -> np.ndarray:
 
 _KINK = (3, 4)  # the columns that carry s0
 _ACROSS = (2, 4, 6)  # the columns that vary with a lane's offset
+_T95 = (12.71, 4.30, 3.18, 2.78, 2.57, 2.45, 2.36, 2.31, 2.26, 2.23, 2.20, 2.18, 2.16, 2.14, 2.13, 2.12, 2.11,
+        2.10, 2.09, 2.09, 2.08, 2.07, 2.07, 2.06, 2.06, 2.06, 2.05, 2.05, 2.05, 2.04, 1.96)  # t(0.975, dof)
 
 
 class RoadModel:
@@ -336,24 +338,40 @@ class RoadModel:
             if t < self.t_enter:
                 break
             cols, best = cols + [c], res
+        lbar_mid = float(np.median(lbars))
+
+        def slope_of(res, v: float) -> float:
+            return float((_slope_row(lbar_mid, v)[cols] / scale[cols]) @ res[0])
+
         s0 = 0.0
+        s0_spread = 0.0
         if any(c in cols for c in _KINK):  # where does the curvature jump? coarse grid, then finer
             def sse(v):
                 r = self._ls(centred(v) / scale, L, owner, n, cols)
                 return (np.inf, None) if r is None else (float(r[2] @ r[2]), r)
             grid = np.arange(-0.8 * self.window_m, 0.8 * self.window_m + 1e-9, 2.0)
-            vals = [sse(v)[0] for v in grid]
+            fits = [sse(v) for v in grid]
+            vals = np.array([f[0] for f in fits])
             s0 = float(grid[int(np.argmin(vals))])
             fine = np.arange(s0 - 2.0, s0 + 2.0 + 1e-9, 0.25)
-            vals = [sse(v)[0] for v in fine]
-            s0 = float(fine[int(np.argmin(vals))])
-            _, best = sse(s0)
+            s0 = float(fine[int(np.argmin([sse(v)[0] for v in fine]))])
+            sse_min, best = sse(s0)
+            # the jump's place is often poorly fixed, and the tangent moves with it: the spread of the
+            # tangent over the places the data cannot tell from the best (SSE within four per-trajectory
+            # variances: positions along one trajectory are not independent)
+            alike = [i for i, f in enumerate(fits) if f[1] is not None and vals[i] <= sse_min * (1.0 + 4.0 / n)]
+            slopes = [slope_of(fits[i][1], float(grid[i])) for i in alike] + [slope_of(best, s0)]
+            s0_spread = 0.5 * float(np.ptp(slopes))
         coef_s, cov, r = best
         coef = np.zeros(Phi.shape[1])
         coef[cols] = coef_s / scale[cols]
-        g = _slope_row(float(np.median(lbars)), s0)[cols] / scale[cols]
+        g = _slope_row(lbar_mid, s0)[cols] / scale[cols]
         slope = float(g @ coef_s)
-        sigma = float(np.sqrt(max(g @ cov @ g, 0.0)))
+        # few trajectories: a cluster-robust variance from n clusters is itself uncertain (Student's t of
+        # n - p degrees of freedom at 95 % over the normal's 1.96)
+        dof = max(n - len(cols), 1)
+        small = float(_T95[min(dof, len(_T95)) - 1]) / 1.96
+        sigma = float(np.hypot(small * np.sqrt(max(g @ cov @ g, 0.0)), s0_spread))
         self.columns = cols
         return coef, slope, sigma, float(np.sqrt(np.mean(r * r))), s0, n
 

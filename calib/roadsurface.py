@@ -34,7 +34,7 @@ def _monomials(s: np.ndarray, l: np.ndarray) -> np.ndarray:
 class RoadSurface:
     """Running normal equations of the carriageway's height field; `normal_at(p)` its unit normal."""
 
-    def __init__(self, height_m: float = 0.15, min_points: int = 400, inlier_m: float = 0.03,
+    def __init__(self, height_m: float = 0.3, min_points: int = 400, inlier_m: float = 0.03,
                  gate_m: float = 0.04, seed: int = 0) -> None:
         self.height_m = height_m
         self.min_points = min_points

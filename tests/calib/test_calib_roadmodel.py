@@ -1,12 +1,13 @@
-"""The centreline road model: one shape through many trajectories, its tangent at the station, and the
-road normal from the ground under the traffic."""
+"""The centreline road model: one shape through many trajectories, its tangent at the station, the
+vehicles joined across the blind zone, and the road surface under the traffic (calib.roadsurface)."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from calib.roadmodel import CorridorPlane, RoadFit, RoadModel
+from calib.roadmodel import RoadFit, RoadModel, _join_across_station
+from calib.roadsurface import RoadSurface
 
 UP = np.array([0.0, 0.0, 1.0])
 X = np.array([1.0, 0.0, 0.0])
@@ -32,14 +33,19 @@ def _lane(heading, offset_m, s, rng, wander_m=0.02):
     return np.column_stack([x + off * nrm[:, 0], y + off * nrm[:, 1], np.full(s.size, -6.0)])
 
 
-def _fill(model, heading, rng, lanes=(5.0, 8.5), n=30, blind_m=14.0, mount_deg=0.0):
-    """Tracks broken by the blind zone: approaching and leaving halves are separate trajectories."""
+SPEED_MPS = 20.0
+
+
+def _fill(model, heading, rng, lanes=(5.0, 8.5), n=30, blind_m=14.0, mount_deg=0.0, headway_s=3.0):
+    """Tracks broken by the blind zone: approaching and leaving halves are separate trajectories (vehicle k
+    passes the station at k · headway_s, at SPEED_MPS)."""
     s_full = np.arange(-70.0, 70.0, 2.5)
     R = _rotz(mount_deg)
     for k in range(n):
         p = _lane(heading, lanes[k % len(lanes)], s_full, rng)
+        t = k * headway_s + s_full / SPEED_MPS
         for half in (s_full < -blind_m, s_full > blind_m):
-            model.add(p[half] @ R.T)
+            model.add(p[half] @ R.T, t[half])
 
 
 @pytest.mark.parametrize("radius_m", [100.0, 300.0, -150.0])
@@ -51,7 +57,7 @@ def test_arc_tangent_at_the_station_from_tracks_broken_by_the_blind_zone(radius_
     truth = _rotz(7.0) @ X
     err = np.degrees(np.arccos(np.clip(fit.tangent @ truth, -1, 1)))
     assert err < 0.01
-    assert fit.rejected == 0 and fit.tracks == 60
+    assert fit.rejected == 0 and fit.tracks == 30  # each vehicle's halves joined across the blind zone
     assert 0.0 < np.degrees(fit.slope_sigma_rad) < 0.01
 
 
@@ -76,7 +82,7 @@ def test_a_lane_change_is_left_out_of_the_shape():
     s = np.arange(-60.0, -14.0, 2.5)
     p = _lane(lambda s: np.zeros_like(s), 5.0, s, rng)
     p[:, 1] += 3.5 * np.clip((s + 50.0) / 25.0, 0, 1)  # changes lane while approaching
-    model.add(p)
+    model.add(p, 100.0 + s / SPEED_MPS)
     fit = model.fit(X, UP)
     assert fit.rejected == 1
     assert np.degrees(np.arccos(fit.tangent @ X)) < 0.01
@@ -85,8 +91,9 @@ def test_a_lane_change_is_left_out_of_the_shape():
 def test_too_few_trajectories_give_no_fit():
     model = RoadModel()
     rng = np.random.default_rng(4)
-    for _ in range(2):
-        model.add(_lane(lambda s: np.zeros_like(s), 5.0, np.arange(-60.0, -14.0, 2.5), rng))
+    s = np.arange(-60.0, -14.0, 2.5)
+    for k in range(2):
+        model.add(_lane(lambda s: np.zeros_like(s), 5.0, s, rng), 3.0 * k + s / SPEED_MPS)
     assert model.fit(X, UP) is None
 
 
@@ -97,18 +104,46 @@ def test_bounded_state():
     assert len(model.tracks) == 10 and all(t.shape[0] <= 8 for t in model.tracks)
 
 
-def test_corridor_plane_ignores_a_verge_step_beside_the_carriageway():
-    # road (lanes 3..12 m left of the sensor) 6 m below, tilted 0.5 deg about x; terrain beyond the road
-    # edge 8 cm lower: a RANSAC plane within 0.15 m mixes both
+def test_halves_of_one_vehicle_are_joined_across_the_station_and_only_those():
+    # two lanes 3.5 m apart, a vehicle every 1.5 s alternating lanes, halves seen for |s| > 14 m; the model's
+    # frame 2 deg off (lateral positions drift 0.035 m per metre): the timing picks the partner, the
+    # lateral check (mean of the two end slopes times the gap) keeps it in its lane
+    rng = np.random.default_rng(7)
+    s_full = np.arange(-70.0, 70.0, 2.5)
+    tracks, vehicle = [], []
+    for k in range(12):
+        p = _lane(lambda s: s / 400.0, (5.0, 8.5)[k % 2], s_full, rng) @ _rotz(2.0).T
+        t = 1.5 * k + s_full / SPEED_MPS
+        for half in (s_full < -14.0, s_full > 14.0):
+            tracks.append((p[half] @ X, p[half] @ np.array([0.0, 1.0, 0.0]), t[half]))
+            vehicle.append(k)
+    groups = _join_across_station(tracks)
+    assert sorted(len(g) for g in groups) == [2] * 12
+    assert all(vehicle[g[0]] == vehicle[g[1]] for g in groups)
+
+
+def test_road_surface_normal_at_the_reference_lane_of_a_twisted_crest_beside_a_verge_step():
+    # carriageway 3..12 m left of the sensor, 6 m below: cross slope 2 % + 0.02 %/m along the road (a banking
+    # run-in), a crest (-1e-4 /m curvature along the road), and the terrain beyond the road edges 8 cm
+    # lower. The normal at the reference lane (4 m left, at the station) is the gradient's there.
     rng = np.random.default_rng(6)
-    tilt = np.radians(0.5)
-    n_true = np.array([0.0, -np.sin(tilt), np.cos(tilt)])
-    xy = np.column_stack([rng.uniform(-50, 50, 6000), rng.uniform(-20, 30, 6000)])
-    z = -6.0 + np.tan(tilt) * xy[:, 1] - np.where((xy[:, 1] < 2.0) | (xy[:, 1] > 13.0), 0.08, 0.0)
+    cross, twist, bend = 0.02, 0.0002, -1e-4
+
+    def height(x, y):
+        return -6.0 + cross * y + twist * x * y + 0.5 * bend * x * x
+
+    xy = np.column_stack([rng.uniform(-40, 40, 8000), rng.uniform(-20, 30, 8000)])
+    z = height(xy[:, 0], xy[:, 1]) - np.where((xy[:, 1] < 2.0) | (xy[:, 1] > 13.0), 0.08, 0.0)
     pts = np.column_stack([xy, z + rng.normal(0, 0.01, xy.shape[0])])
-    cp = CorridorPlane(seed=0)
+    surface = RoadSurface(seed=0)
     straight = RoadFit(X, 0.0, 3, 0, 0.0, X, np.array([0.0, 1.0, 0.0]), np.zeros(8), 0.0, 50.0)
-    for chunk in np.array_split(pts, 4):
-        cp.add(chunk, straight, UP, 6.0, (2.5, 12.5), 50.0)
-    assert np.degrees(np.arccos(cp.normal @ n_true)) < 0.01
-    assert cp.normal @ UP > 0
+    for chunk in np.array_split(pts, 8):
+        surface.add(chunk, straight, UP, 6.0 - 4.0 * cross, (2.5, 12.5), 30.0)
+    n_true = np.array([-(twist * 4.0), -cross, 1.0])  # gradient at x = 0, y = 4
+    n_true /= np.linalg.norm(n_true)
+    n = surface.normal_at(np.array([0.0, 4.0, -6.0]))
+    assert np.degrees(np.arccos(n @ n_true)) < 0.005
+    assert n @ UP > 0
+    # a plane through the same points (what CorridorPlane reported) misses the twist at the lane by
+    # atan(0.0002 · 7.5 m) = 0.086 deg: the test would see it
+    assert np.degrees(np.arctan(twist * 7.5)) > 0.05
