@@ -19,7 +19,7 @@ different movement at a junction) have a large residual and are left out (`fit`)
 
 from __future__ import annotations
 
-from collections import deque
+from collections import Counter, deque
 from dataclasses import dataclass
 
 import numpy as np
@@ -70,12 +70,12 @@ class RoadFit:
 
 
 def _join_across_station(tracks: list[tuple[np.ndarray, np.ndarray, np.ndarray]], time_tol_s: float = 0.35,
-                         lateral_tol_m: float = 1.0) -> list[list[int]]:
+                         lateral_tol_m: float = 1.0, speed_tol_mps: float = 3.0) -> list[list[int]]:
     """Groups of indices into tracks [(s, l, t)], each one vehicle: a track that ends before the station
     and one that starts beyond it in the same direction, where their speeds bring the first there in
-    time (within time_tol_s) and on its line (within lateral_tol_m: across the gap the lateral position
-    moves by the mean of the two end slopes times the gap, exact for a constant curvature); greedy, best
-    timing first."""
+    time (within time_tol_s), at its speed (within speed_tol_mps) and on its line (within lateral_tol_m:
+    across the gap the lateral position moves by the mean of the two end slopes times the gap, exact for a
+    constant curvature); only pairs without a rival candidate."""
     ends = [_end_motion(s, l, t) for s, l, t in tracks]
     cand = []
     for i, (s, l, t) in enumerate(tracks):
@@ -89,12 +89,16 @@ def _join_across_station(tracks: list[tuple[np.ndarray, np.ndarray, np.ndarray]]
             gap_m = sj[0] - s[-1]
             late = (tj[0] - t[-1]) - gap_m / (0.5 * (v + vj))
             lateral = lj[0] - l[-1] - 0.5 * (slope_out + slope_in) * gap_m
-            if abs(late) <= time_tol_s and abs(lateral) <= lateral_tol_m:
+            if abs(late) <= time_tol_s and abs(lateral) <= lateral_tol_m and abs(vj - v) <= speed_tol_mps:
                 cand.append((abs(late), i, j))
+    # only unambiguous matches: a wrong partner (another vehicle, whose near side is another width off its
+    # lane) would bias the shape more than a missing one costs
+    rivals_i = Counter(i for _, i, _ in cand)
+    rivals_j = Counter(j for _, _, j in cand)
     partner: dict[int, int] = {}
     taken: set[int] = set()
     for _, i, j in sorted(cand):
-        if i not in partner and j not in taken:
+        if rivals_i[i] == 1 and rivals_j[j] == 1:
             partner[i] = j
             taken.add(j)
     return [[i, partner[i]] if i in partner else [i] for i in range(len(tracks)) if i not in taken]
@@ -202,8 +206,10 @@ class RoadModel:
         return float(min(a, b)), float(max(a, b))
 
     def _lanes(self, fit: RoadFit) -> np.ndarray | None:
-        """Median offsets of the +X trajectories that share a lane with several others, or None."""
-        offs = np.array([float(np.median(fit.offset(p))) for p in self.tracks if (p[-1] - p[0]) @ fit.x > 0])
+        """Median offsets of the +X trajectories that share a lane with several others (each from its positions
+        within the fitted window: beyond it the shape is not known), or None."""
+        inside = [p[np.abs(p @ fit.x) <= fit.window_m] for p in self.tracks if (p[-1] - p[0]) @ fit.x > 0]
+        offs = np.array([float(np.median(fit.offset(p))) for p in inside if p.shape[0] >= 3])
         if not offs.size:
             return None
         near = np.abs(offs[:, None] - offs[None, :]) <= 1.0

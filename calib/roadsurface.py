@@ -23,6 +23,7 @@ import numpy as np
 from calib.ground import ransac_plane
 
 _SCALE_M = 50.0  # monomials in units of 50 m: the normal equations stay well conditioned
+T_ENTER = 4.0  # |t| a twist or bend term needs to stay in the surface
 
 
 def _monomials(s: np.ndarray, l: np.ndarray) -> np.ndarray:
@@ -47,6 +48,7 @@ class RoadSurface:
         self._n = 0
         self._ata = np.zeros((5, 5))
         self._atz = np.zeros(5)
+        self._zz = 0.0
         self._coef: np.ndarray | None = None
         self._axes: np.ndarray | None = None  # (3, 3) rows s, l, h of the frozen frame, sensor frame
 
@@ -83,9 +85,30 @@ class RoadSurface:
         A = _monomials(r[:, 0], r[:, 1])
         self._ata += A.T @ A
         self._atz += A.T @ r[:, 2]
+        self._zz += float(r[:, 2] @ r[:, 2])
         self._n += q.shape[0]
-        if self._n >= self.min_points and np.linalg.cond(self._ata) < 1e12:
-            self._coef = np.linalg.solve(self._ata, self._atz)
+        if self._n >= self.min_points:
+            self._coef = self._solve()
+
+    def _solve(self) -> np.ndarray | None:
+        """The plane terms always; the twist (s·l) and bend (s²) terms only where the points show them
+        (|t| > T_ENTER): ground seen on one side of the station only (a pitched mount) would otherwise
+        extrapolate range noise into the normal at the station."""
+        terms = [0, 1, 2, 3, 4]
+        while True:
+            M = self._ata[np.ix_(terms, terms)]
+            if np.linalg.cond(M) > 1e12:
+                return self._coef
+            c = np.linalg.solve(M, self._atz[terms])
+            sse = max(self._zz - 2.0 * c @ self._atz[terms] + c @ M @ c, 0.0)
+            se = np.sqrt(np.diag(np.linalg.inv(M)) * sse / max(self._n - len(terms), 1))
+            t = np.abs(c) / np.maximum(se, 1e-300)
+            weak = [(t[i], k) for i, k in enumerate(terms) if k >= 3 and t[i] < T_ENTER]
+            if not weak:
+                coef = np.zeros(5)
+                coef[terms] = c
+                return coef
+            terms.remove(min(weak)[1])
 
     def normal_at(self, p: np.ndarray) -> np.ndarray | None:
         """(3,) unit upward normal of the surface above the sensor-frame point p (3,), or None before the
