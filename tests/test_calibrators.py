@@ -14,13 +14,22 @@ from tools.cli import catalogue_dir
 
 TOL_DEG = 0.004
 FAMILIES = {  # name: (catalogue scenario, overrides, {calibrator: (final err_deg, final yaw error deg)})
-    "arc": ("arc", {"duration_s": 40.0}, {"wen2023": (0.24118, -0.24118), "centreline": (0.02194, -0.02193)}),
+    "arc": ("arc", {"duration_s": 40.0}, {"wen2023": (0.24118, -0.24118), "centreline": (0.03366, -0.03363)}),
     "arc_inside": ("arc", {"duration_s": 40.0, "mount.offset_m": -13.0},
-                   {"wen2023": (0.77585, 0.77585), "centreline": (0.00226, 0.00053)}),
-    "s_curve": ("s_curve", {"duration_s": 40.0}, {"wen2023": (16.05903, 16.05903), "centreline": (0.4682, -0.38508)}),
-    "two_way": ("two_way", {"duration_s": 30.0}, {"wen2023": (0.06769, 0.06769), "centreline": (0.04352, 0.00824)}),
+                   {"wen2023": (0.77585, 0.77585), "centreline": (0.02717, -0.02707)}),
+    "s_curve": ("s_curve", {"duration_s": 40.0}, {"wen2023": (16.05903, 16.05903), "centreline": (0.20092, 0.20093)}),
+    "two_way": ("two_way", {"duration_s": 30.0}, {"wen2023": (0.06769, 0.06769), "centreline": (0.03186, 0.00202)}),
+    # an 8 % crest on a 100 m vertical curve centred on the station (the vertical plan's worst cell for a
+    # plane through the window's ground: a parabola's mean slope is not its slope at the station)
+    "crest": ("grade", {"duration_s": 30.0, "road.grade_pct": 4.0, "road.grade_end_pct": -4.0,
+                        "road.vertical_curve_m": 100.0, "road.vertical_curve_offset_m": 0.0},
+              {"wen2023": (0.53157, 0.01169), "centreline": (0.007, 0.00241)}),
+    # a 6 % banked bend, mount on the approach inside the 60 m run-in (the surface twists along the road)
+    "banking_run_in": ("banked_curve", {"duration_s": 30.0, "road.lanes": 2, "road.crossfall_pct": 0.0,
+                                        "mount.station_m": 80.0},
+                       {"wen2023": (3.81614, -1.78658), "centreline": (0.07303, -0.07109)}),
     "yaw40": ("straight", {"duration_s": 30.0, "mount.yaw_deg": 40.0, "mount.pitch_deg": 10.0, "mount.roll_deg": -6.0},
-              {"wen2023": (0.20535, 0.03636), "centreline": (0.0044, -0.00277)}),
+              {"wen2023": (0.20535, 0.03636), "centreline": (0.00364, 0.00051)}),
 }
 
 
@@ -35,6 +44,7 @@ def test_final_errors_of_both_calibrators_are_pinned(family):
         assert r["err_deg"] == pytest.approx(err, abs=TOL_DEG), name
         assert r["yaw_err_deg"] == pytest.approx(yaw_err, abs=TOL_DEG), name  # a 0.015 deg yaw bias fails here
         assert np.isfinite(r["unc_deg"]) and r["unc_deg"] > 0
-    # where the paper names its limit (bends, the mount at an S-curve's inflection) the default holds
-    if family in ("arc", "arc_inside", "s_curve"):
+    # where the paper names its limit (bends, the mount at an S-curve's inflection, vertical curves, a
+    # twisting surface) the default holds
+    if family in ("arc", "arc_inside", "s_curve", "crest", "banking_run_in"):
         assert result["centreline"]["err_deg"] < 0.5 * result["wen2023"]["err_deg"]

@@ -76,9 +76,9 @@ def paper_run(tmp_path_factory):
 
 # paper_run's final estimate and positioning, measured (deterministic); the angle band is far inside the
 # 0.015 deg a mis-reported rotation adds (the remaining yaw error is range noise on the near side, README)
-PAPER_RUN_EST_DEG = {"roll_deg": 4.00099, "pitch_deg": 9.99954, "yaw_deg": 5.98981}  # centreline's road model
+PAPER_RUN_EST_DEG = {"roll_deg": 4.00115, "pitch_deg": 9.99982, "yaw_deg": 5.98823}  # centreline's road model
 PAPER_RUN_POSITIONING_M = {
-    "calibrated": {"longitudinal_rmse_m": 0.01719, "lateral_rmse_m": 0.04887, "vertical_rmse_m": 0.00058},
+    "calibrated": {"longitudinal_rmse_m": 0.01731, "lateral_rmse_m": 0.04943, "vertical_rmse_m": 0.00281},
     "uncalibrated": {"longitudinal_rmse_m": 1.5642, "lateral_rmse_m": 3.7854, "vertical_rmse_m": 6.7036},
 }
 
@@ -89,7 +89,7 @@ def test_final_estimate_is_pinned(paper_run):
     assert final is not None and result.summary["vehicles_fitted"] == 43
     for key, pinned in PAPER_RUN_EST_DEG.items():
         assert final["est"][key] == pytest.approx(pinned, abs=0.002), key
-    assert final["err_deg"] == pytest.approx(0.01042, abs=0.002)
+    assert final["err_deg"] == pytest.approx(0.01203, abs=0.002)
     assert result.summary["converged_after_vehicles"] == 2
 
 

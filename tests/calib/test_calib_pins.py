@@ -13,11 +13,11 @@ from scipy.spatial.transform import Rotation
 
 PINS = {  # (calibrator, rpy, noise_m) -> final geodesic error, degrees
     ("wen2023", (4.0, 10.0, 6.0), 0.0): 0.01439,
-    ("centreline", (4.0, 10.0, 6.0), 0.0): 0.00394,
+    ("centreline", (4.0, 10.0, 6.0), 0.0): 0.00022,
     ("wen2023", (12.0, -3.0, 25.0), 0.0): 0.02154,
-    ("centreline", (12.0, -3.0, 25.0), 0.0): 0.00509,
+    ("centreline", (12.0, -3.0, 25.0), 0.0): 0.00046,
 }
-NOISY = {"wen2023": 0.00662, "centreline": 0.00307}  # 3 cm range noise, > 30 vehicles
+NOISY = {"wen2023": 0.00662, "centreline": 0.00120}  # 3 cm range noise, > 30 vehicles
 TOL_DEG = 0.003
 
 
