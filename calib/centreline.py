@@ -27,6 +27,7 @@ from calib.roadmodel import RoadModel
 from calib.roadsurface import RoadSurface
 
 MOUNT_CHANGE = "mount change detected"
+MOVEMENT_DEG = 10.0  # [deg] straight drives this close in direction are one movement (bootstrap)
 SURFACE_WINDOW_M = 30.0  # [m] along the road: the surface is a local model of the station's neighbourhood
 
 
@@ -43,7 +44,7 @@ class Centreline:
         p = self.params
         self._front = Frontend(p)
         self._dirs = DirectionStats(p.min_vehicles, p.dir_gate_deg)
-        self._straight: deque = deque(maxlen=self._dirs.keep_last)  # per entry of _dirs.recent: a straight drive
+        self._straight: deque = deque(maxlen=self._dirs.keep_last)  # per entry of _dirs.recent: (straight, distance m)
         self._road = RoadModel(p.road_max_tracks, window_m=p.road_window_m, reject_m=p.road_reject_m,
                                min_gen_tracks=p.road_min_gen_tracks)
         self._fit = None
@@ -156,16 +157,23 @@ class Centreline:
         else:
             return added  # neither (a lane change): its direction is not the road's
         self._dirs.add(vd, trk.gen, normal, direction)
-        self._straight.append(direction is vd.direction)
+        # (a straight drive, its line's distance from the sensor's foot in the road plane)
+        along = trk.positions - np.outer(trk.positions @ normal, normal)
+        self._straight.append((direction is vd.direction, float(np.median(np.linalg.norm(
+            along - np.outer(along @ vd.direction, vd.direction), axis=1)))))
+        if direction is vd.direction and not self._trusted() and self._adopt_main_movement():
+            return False
         # a run of same-sign residuals beyond bump_dir_deg: the sensor turned about the road normal. Only
         # straight drives vote: the chords and circle tangents of curved tracks on a bend's entry or exit
-        # all miss the station's tangent the same way, like a turned sensor
+        # all miss the station's tangent the same way, like a turned sensor; and a knock turns the mount
+        # by degrees, not like the crossing road's straight drives at a junction (bump_max_deg)
         if self._dirs.count >= p.min_vehicles:
             last = list(self._dirs.recent)[-p.bump_window:]
             straight = list(self._straight)[-len(last):]
-            res = np.array([e[2] if e[2] is not None and ok else 0.0 for e, ok in zip(last, straight)])
+            res = np.array([e[2] if e[2] is not None and ok else 0.0 for e, (ok, _) in zip(last, straight)])
             for sign in (1.0, -1.0):
-                votes = [e for e, r in zip(last, res) if sign * r > p.bump_dir_deg]
+                voting = [k for k, r in enumerate(res) if p.bump_dir_deg < sign * r <= p.bump_max_deg]
+                votes = [last[k] for k in voting]
                 vote_res = np.array([e[2] for e in votes])
                 # a turned sensor shifts every vehicle alike; scattered residuals are the road's doing
                 agree = vote_res.size and np.std(vote_res) <= 0.3 * abs(np.mean(vote_res))
@@ -173,9 +181,33 @@ class Centreline:
                     events.append(MOUNT_CHANGE)
                     self._mount_changed()
                     self._dirs.reseed(votes)
-                    self._straight.extend([True] * len(self._dirs.recent))
+                    self._straight.extend([straight[k] for k in voting])
                     return False
         return added
+
+    def _adopt_main_movement(self) -> bool:
+        """While the road model is not trusted: when the straight drives nearest the sensor (the road it is
+        mounted beside; at a junction the first vehicles may all be crossing traffic, farther out) are
+        another movement than the current X, start again from that movement (directions folded: both
+        senses of one road count together). True if it did."""
+        kept = [(e, dist) for e, (ok, dist) in zip(self._dirs.recent, self._straight) if ok]
+        if len(kept) < 3:
+            return False
+        d = np.array([e[0] for e, _ in kept])
+        dist = np.array([dist for _, dist in kept])
+        alike = np.abs(d @ d.T) >= np.cos(np.radians(MOVEMENT_DEG))
+        movement = alike.sum(axis=1) >= 2  # a drive another one agrees with, not a stray
+        x = self._x()
+        if not movement.any() or x is None:
+            return False
+        nearest = int(np.flatnonzero(movement)[np.argmin(dist[movement])])
+        if abs(d[nearest] @ x) >= np.cos(np.radians(MOVEMENT_DEG)):
+            return False
+        chosen = [(e, dist) for (e, dist), a in zip(kept, alike[nearest]) if a]
+        self._restart()
+        self._dirs.reseed([e for e, _ in chosen])
+        self._straight.extend([(True, dist) for _, dist in chosen])
+        return True
 
     def _estimate(self, fr, events) -> Estimate:
         p = self.params

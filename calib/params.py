@@ -120,11 +120,17 @@ class CentrelineParams(Wen2023Params):
     road_max_angle_deg: float = _p(30.0, 0.1, 90.0)  # [deg] tracks turned farther from X are other movements
     # adaptation (mount changes)
     bump_dir_deg: float = _p(0.5, 0.01, 45.0)  # [deg] direction residual that votes for a mount change
+    bump_max_deg: float = _p(10.0, 0.01, 90.0)  # [deg] larger residuals are other movements, not a knock
     bump_window: int = _p(5, 2, 1000)  # last vehicles looked at
     bump_votes: int = _p(4, 1, 1000)  # of which this many, same sign, trigger a mount change
 
     def _check(self) -> None:
         super()._check()
+        if self.bump_max_deg <= self.bump_dir_deg:
+            raise CalibConfigError(
+                f"calibrator.bump_max_deg = {self.bump_max_deg} is not allowed; expected > bump_dir_deg "
+                f"({self.bump_dir_deg})"
+            )
         if self.bump_votes > self.bump_window:
             raise CalibConfigError(
                 f"calibrator.bump_votes = {self.bump_votes} is not allowed; expected <= bump_window "
