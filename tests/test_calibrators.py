@@ -28,6 +28,9 @@ FAMILIES = {  # name: (catalogue scenario, overrides, {calibrator: (final err_de
     "banking_run_in": ("banked_curve", {"duration_s": 30.0, "road.lanes": 2, "road.crossfall_pct": 0.0,
                                         "mount.station_m": 80.0},
                        {"wen2023": (3.81614, -1.78658), "centreline": (0.07303, -0.07109)}),
+    # a T junction whose first fitted vehicles are crossing traffic: the bootstrap must end on the road the
+    # sensor stands beside, not the crossing one 90 deg away
+    "tee": ("tee", {}, {"wen2023": (33.5827, 33.5827), "centreline": (0.12928, -0.12925)}),
     "yaw40": ("straight", {"duration_s": 30.0, "mount.yaw_deg": 40.0, "mount.pitch_deg": 10.0, "mount.roll_deg": -6.0},
               {"wen2023": (0.20535, 0.03636), "centreline": (0.00364, 0.00051)}),
 }
@@ -46,5 +49,5 @@ def test_final_errors_of_both_calibrators_are_pinned(family):
         assert np.isfinite(r["unc_deg"]) and r["unc_deg"] > 0
     # where the paper names its limit (bends, the mount at an S-curve's inflection, vertical curves, a
     # twisting surface) the default holds
-    if family in ("arc", "arc_inside", "s_curve", "crest", "banking_run_in"):
+    if family in ("arc", "arc_inside", "s_curve", "crest", "banking_run_in", "tee"):
         assert result["centreline"]["err_deg"] < 0.5 * result["wen2023"]["err_deg"]

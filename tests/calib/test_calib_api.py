@@ -62,6 +62,8 @@ def test_road_model_keys_belong_to_centreline_not_to_the_paper():
         make_calibrator("wen2023", bump_votes=3)
     with pytest.raises(CalibConfigError, match=r"calibrator\.bump_votes = 9 is not allowed; expected <= bump_window"):
         make_calibrator("centreline", bump_votes=9)
+    with pytest.raises(CalibConfigError, match=r"calibrator\.bump_max_deg = 0\.5 is not allowed; expected > bump_dir_deg"):
+        make_calibrator("centreline", bump_max_deg=0.5)
 
 
 def test_overrides_apply_and_ints_pass_as_floats():
