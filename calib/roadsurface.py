@@ -51,6 +51,7 @@ class RoadSurface:
         self._zz = 0.0
         self._coef: np.ndarray | None = None
         self._axes: np.ndarray | None = None  # (3, 3) rows s, l, h of the frozen frame, sensor frame
+        self._missed = 0  # frames in a row whose candidates mostly missed the surface
 
     @property
     def ready(self) -> bool:
@@ -73,7 +74,14 @@ class RoadSurface:
             self._axes = np.vstack([fit.x, fit.y, np.cross(fit.x, fit.y)])
         if self._coef is not None:
             r = q @ self._axes.T
-            q = q[np.abs(r[:, 2] - _monomials(r[:, 0], r[:, 1]) @ self._coef) < self.gate_m]
+            near = np.abs(r[:, 2] - _monomials(r[:, 0], r[:, 1]) @ self._coef) < self.gate_m
+            # a surface that most of the carriageway's points miss is wrong (an early frame's plane was
+            # not the road): frames in a row like that start it again
+            self._missed = self._missed + 1 if np.count_nonzero(near) < 0.5 * near.size else 0
+            if self._missed >= 3:
+                self.reset()
+                return
+            q = q[near]
         else:
             plane = ransac_plane(q, 50, self.inlier_m, 45.0, self.rng)
             if plane is None:
@@ -94,7 +102,7 @@ class RoadSurface:
         """The plane terms always; the twist (s·l) and bend (s²) terms only where the points show them
         (|t| > T_ENTER): ground seen on one side of the station only (a pitched mount) would otherwise
         extrapolate range noise into the normal at the station."""
-        terms = [0, 1, 2, 3, 4]
+        terms = [0, 1, 2] + [k for k in (3, 4) if self._separable(k)]
         while True:
             M = self._ata[np.ix_(terms, terms)]
             if np.linalg.cond(M) > 1e12:
@@ -109,6 +117,18 @@ class RoadSurface:
                 coef[terms] = c
                 return coef
             terms.remove(min(weak)[1])
+
+    def _separable(self, k: int) -> bool:
+        """Whether term k is more than the plane terms in disguise: its column keeps ≥ 10 % of its spread
+        after projection onto them (ground seen at |s| ≈ 23 m only makes s² a constant)."""
+        plane = [0, 1, 2]
+        A = self._ata
+        App = A[np.ix_(plane, plane)]
+        if np.linalg.cond(App) > 1e12:
+            return False
+        resid = A[k, k] - A[k, plane] @ np.linalg.solve(App, A[plane, k])
+        spread = A[k, k] - A[0, k] ** 2 / max(A[0, 0], 1.0)
+        return bool(spread > 0 and resid >= 0.1 * spread)
 
     def normal_at(self, p: np.ndarray) -> np.ndarray | None:
         """(3,) unit upward normal of the surface above the sensor-frame point p (3,), or None before the
