@@ -102,7 +102,7 @@ class RoadSurface:
         """The plane terms always; the twist (s·l) and bend (s²) terms only where the points show them
         (|t| > T_ENTER): ground seen on one side of the station only (a pitched mount) would otherwise
         extrapolate range noise into the normal at the station."""
-        terms = [0, 1, 2] + [k for k in (3, 4) if self._separable(k)]
+        terms = [0, 1, 2, 3] + ([4] if self._bend_separable() else [])
         while True:
             M = self._ata[np.ix_(terms, terms)]
             if np.linalg.cond(M) > 1e12:
@@ -118,17 +118,17 @@ class RoadSurface:
                 return coef
             terms.remove(min(weak)[1])
 
-    def _separable(self, k: int) -> bool:
-        """Whether term k is more than the plane terms in disguise: its column keeps ≥ 10 % of its spread
-        after projection onto them (ground seen at |s| ≈ 23 m only makes s² a constant)."""
-        plane = [0, 1, 2]
+    def _bend_separable(self) -> bool:
+        """Whether the bend term (s²) leaves the cross slope measurable: it may not inflate the cross slope's
+        variance more than tenfold (ground seen only near |s| = 23 m from a 12 m pole makes s² a constant
+        that trades with the intercept and the cross slope, and the roll follows it)."""
         A = self._ata
-        App = A[np.ix_(plane, plane)]
-        if np.linalg.cond(App) > 1e12:
+        plane, bent = [0, 1, 2], [0, 1, 2, 4]
+        if np.linalg.cond(A[np.ix_(bent, bent)]) > 1e12:
             return False
-        resid = A[k, k] - A[k, plane] @ np.linalg.solve(App, A[plane, k])
-        spread = A[k, k] - A[0, k] ** 2 / max(A[0, 0], 1.0)
-        return bool(spread > 0 and resid >= 0.1 * spread)
+        var_plane = np.linalg.inv(A[np.ix_(plane, plane)])[2, 2]
+        var_bent = np.linalg.inv(A[np.ix_(bent, bent)])[2, 2]
+        return bool(var_bent <= 10.0 * var_plane)
 
     def normal_at(self, p: np.ndarray) -> np.ndarray | None:
         """(3,) unit upward normal of the surface above the sensor-frame point p (3,), or None before the
