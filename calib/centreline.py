@@ -48,6 +48,7 @@ class Centreline:
         self._road = RoadModel(p.road_max_tracks, window_m=p.road_window_m, reject_m=p.road_reject_m,
                                min_gen_tracks=p.road_min_gen_tracks)
         self._fit = None
+        self._lane_m: float | None = None  # lateral offset of the reference lane's centre from the fit, m
         self._fitted = 0
         self._surface = RoadSurface(seed=p.seed)
         self._gen_stamps: list[float] = []  # when the road model reached generation 1, 2 (see _track_gen)
@@ -70,6 +71,7 @@ class Centreline:
         self._bends.clear()
         self._road.reset()
         self._fit = None
+        self._lane_m = None
         self._fitted = 0
         self._surface.reset()
         self._gen_stamps = []
@@ -115,6 +117,8 @@ class Centreline:
         if added and ground.normal is not None and len(self._road.tracks) >= self.params.min_vehicles:
             x0 = self._front.in_plane(self._x())
             self._fit = self._road.fit(x0, ground.normal) or self._fit
+            # (only a new fit or a new trajectory moves it: not recomputed per frame)
+            self._lane_m = None if self._fit is None else self._road.reference_offset_m(self._fit)
             # generations: 1 once a fit exists (tracked points then follow its shape), 2 once a fit rests
             # on generation-1 tracks; older tracks' points are superseded (RoadModel.fit)
             if self.params.own_heading and self._trusted() and len(self._gen_stamps) < 2 and (
@@ -214,10 +218,9 @@ class Centreline:
         x = self._x()
         ground = self._front.ground
         normal = ground.normal
-        lane_m = self._road.reference_offset_m(self._fit) if self._fit is not None and self._surface.ready else None
-        if lane_m is not None:
+        if self._lane_m is not None and self._surface.ready:
             # the carriageway's own surface at the reference lane's station, not every plane the sensor sees
-            normal = self._surface.normal_at(lane_m * self._fit.y)
+            normal = self._surface.normal_at(self._lane_m * self._fit.y)
         if x is not None and normal is not None:
             self._R = road_frame(x, normal, x_in_plane=True)  # the road's forward direction lies in its surface
             self._has_estimate = True

@@ -25,7 +25,6 @@ from dataclasses import dataclass
 import numpy as np
 
 
-
 @dataclass(frozen=True)
 class RoadFit:
     """tangent : (3,) unit, sensor frame, the centreline's direction at the station (in the road plane)
@@ -109,7 +108,7 @@ def _end_motion(s: np.ndarray, l: np.ndarray, t: np.ndarray, part: float = 0.3) 
     `part` of its length."""
     dur = t[-1] - t[0]
     v = (s[-1] - s[0]) / dur if dur > 0 else 0.0
-    k = max(int(round(part * s.size)), 2)
+    k = max(round(part * s.size), 2)
 
     def slope(a: np.ndarray, b: np.ndarray) -> float:
         ds = a[-1] - a[0]
