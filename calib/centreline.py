@@ -49,6 +49,7 @@ class Centreline:
                                min_gen_tracks=p.road_min_gen_tracks)
         self._fit = None
         self._lane_m: float | None = None  # lateral offset of the reference lane's centre from the fit, m
+        self._band: tuple[float, float] | None = None  # the road surface's lateral band (RoadModel.surface_band)
         self._fitted = 0
         self._surface = RoadSurface(seed=p.seed)
         self._gen_stamps: list[float] = []  # when the road model reached generation 1, 2 (see _track_gen)
@@ -72,6 +73,7 @@ class Centreline:
         self._road.reset()
         self._fit = None
         self._lane_m = None
+        self._band = None
         self._fitted = 0
         self._surface.reset()
         self._gen_stamps = []
@@ -117,8 +119,9 @@ class Centreline:
         if added and ground.normal is not None and len(self._road.tracks) >= self.params.min_vehicles:
             x0 = self._front.in_plane(self._x())
             self._fit = self._road.fit(x0, ground.normal) or self._fit
-            # (only a new fit or a new trajectory moves it: not recomputed per frame)
+            # (only a new fit or a new trajectory moves them: not recomputed per frame)
             self._lane_m = None if self._fit is None else self._road.reference_offset_m(self._fit)
+            self._band = None if self._fit is None else self._road.surface_band(self._fit)
             # generations: 1 once a fit exists (tracked points then follow its shape), 2 once a fit rests
             # on generation-1 tracks; older tracks' points are superseded (RoadModel.fit)
             if self.params.own_heading and self._trusted() and len(self._gen_stamps) < 2 and (
@@ -126,7 +129,7 @@ class Centreline:
                 self._gen_stamps.append(fr.stamp)
         if fr.ground_points is not None and self._fit is not None and ground.normal is not None:
             self._surface.add(fr.ground_points, self._fit, ground.normal, ground.d,
-                              self._road.surface_band(self._fit), SURFACE_WINDOW_M)
+                              self._band, SURFACE_WINDOW_M)
         return self._estimate(fr, events)
 
     def _finish_vehicle(self, trk, events: list[str]) -> bool:
