@@ -215,6 +215,9 @@ def _worker(conn, spec: _Spec) -> None:
     """The worker's loop: make the feeder, then feed every delivery in order until told to stop."""
     for signum in (signal.SIGINT, signal.SIGTERM):  # the loop handles them (it flushes), then closes us
         signal.signal(signum, signal.SIG_IGN)
+    from threadpoolctl import threadpool_limits
+
+    threadpool_limits(limits=1, user_api="blas")  # as the loop's own process (sim.loop.run.run_shared)
     try:
         feeder = CalibratorFeeder(lambda: _make(spec))
     except Exception as exc:  # noqa: BLE001 (handed to the loop, which raises it)

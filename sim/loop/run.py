@@ -184,11 +184,16 @@ def run_shared(targets: Sequence[tuple[Scenario, Path | None]], *, progress: boo
         if simulated(scenario) != simulated(targets[0][0]):
             raise ValueError(f"run_shared: {scenario.name} differs from {targets[0][0].name} outside "
                              "[calibrator], name and [output]")
+    from threadpoolctl import threadpool_limits
+
     stop = _StopRequest()
     in_main_thread = threading.current_thread() is threading.main_thread()  # only it may set handlers
     previous = (signal.signal(signal.SIGINT, stop), signal.signal(signal.SIGTERM, stop)) if in_main_thread else None
     try:
-        return _run(targets, progress, stop, stream_url)
+        # one BLAS thread: the loop runs its own (the scan's pool, the calibrator); OpenBLAS's on top of them
+        # spin between calls and took a third of the CPU on 2 cores (bench loop: 0.70 -> 0.61 raw casts/frame)
+        with threadpool_limits(limits=1, user_api="blas"):
+            return _run(targets, progress, stop, stream_url)
     finally:
         if previous is not None:
             signal.signal(signal.SIGINT, previous[0])
