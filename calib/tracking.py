@@ -1,10 +1,10 @@
 """Multi-vehicle tracking: one Kalman filter (constant velocity, 3-D) per track, Mahalanobis gating,
 Hungarian assignment (scipy linear_sum_assignment), birth and death, and an RTS smoother over a finished
 track (the paper's KF-smoothed trajectory). The smoother is filterpy's (rts_smoother); predict and update
-are filterpy.kalman.predict / update written out for this filter (`kf_predict`, `kf_update`): the same
-numpy products, minus the wrappers and the products with the measurement matrix H = [I 0], which are its
-slices (a BLAS product with exact 0s and 1s is exact), so the states are filterpy's to the bit (tested);
-they ran ~50 times a frame and cost more than the rest of the tracker.
+are filterpy.kalman.predict / update for this filter, fused into one compiled step (`kf_step`: F and Q of
+the constant-velocity model and H = [I 0] written out, the Joseph form as filterpy's): they ran ~50 times a
+frame at ~20 us each through numpy and cost more than the rest of the tracker; the states agree with
+filterpy's KalmanFilter to 1e-9 (tested).
 
 Each detection carries its own time (the mean firing time of its points within the revolution), and
 every prediction goes to that time: a vehicle seen early in a sweep and one seen late are each compared
@@ -19,6 +19,7 @@ from dataclasses import dataclass
 
 import numpy as np
 from filterpy.kalman import rts_smoother
+from numba import njit
 from scipy.optimize import linear_sum_assignment
 
 from calib.detection import Detections
@@ -48,19 +49,68 @@ def cv_Q(dt: float, accel_var: float) -> np.ndarray:
     return Q
 
 
-def kf_predict(x: np.ndarray, P: np.ndarray, F: np.ndarray, Q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """filterpy.kalman.predict(x, P, F, Q): x (6,), P (6, 6) → the prior."""
-    return np.dot(F, x), np.dot(np.dot(F, P), F.T) + Q
-
-
-def kf_update(x: np.ndarray, P: np.ndarray, z: np.ndarray, R: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """filterpy.kalman.update(x, P, z, R, H) for H = [I 0] (the position is measured): z (3,), R (3, 3)."""
-    PHT = np.ascontiguousarray(P[:, :3])  # P Hᵀ, laid out as filterpy's product is
-    K = np.dot(PHT, np.linalg.inv(P[:3, :3] + R))  # S = H P Hᵀ + R
-    x = x + np.dot(K, z - x[:3])
-    I_KH = _I6.copy()
-    I_KH[:, :3] -= K
-    return x, np.dot(np.dot(I_KH, P), I_KH.T) + np.dot(np.dot(K, R), K.T)  # Joseph form, as filterpy
+@njit(cache=True, nogil=True)
+def kf_step(x: np.ndarray, P: np.ndarray, dt: float, accel_var: float, z: np.ndarray, R: np.ndarray):
+    """filterpy.kalman.predict(x, P, cv_F(dt), cv_Q(dt, accel_var)), then update(z, R, H = [I 0]) in the
+    Joseph form: x (6,), P (6, 6), z (3,) the measured position, R (3, 3) → the posterior (x, P)."""
+    q11, q12, q22 = accel_var * dt**3 / 3, accel_var * dt**2 / 2, accel_var * dt
+    xp = np.empty(6)
+    for i in range(3):
+        xp[i] = x[i] + dt * x[i + 3]
+        xp[i + 3] = x[i + 3]
+    Pp = np.empty((6, 6))  # F P Fᵀ + Q with F = [[I, dt I], [0, I]]
+    for i in range(6):
+        for j in range(6):
+            v = P[i, j]
+            if i < 3:
+                v += dt * P[i + 3, j]
+            if j < 3:
+                v += dt * P[i, j + 3] + (dt * dt * P[i + 3, j + 3] if i < 3 else 0.0)
+            Pp[i, j] = v
+    for i in range(3):
+        Pp[i, i] += q11
+        Pp[i, i + 3] += q12
+        Pp[i + 3, i] += q12
+        Pp[i + 3, i + 3] += q22
+    S = Pp[:3, :3] + R  # the innovation covariance, inverted by its adjugate
+    a, b, c, d, e, f, g, h, k = S[0, 0], S[0, 1], S[0, 2], S[1, 0], S[1, 1], S[1, 2], S[2, 0], S[2, 1], S[2, 2]
+    adj = np.array([[e * k - f * h, c * h - b * k, b * f - c * e],
+                    [f * g - d * k, a * k - c * g, c * d - a * f],
+                    [d * h - e * g, b * g - a * h, a * e - b * d]])
+    Si = adj / (a * adj[0, 0] + b * adj[1, 0] + c * adj[2, 0])
+    K = np.zeros((6, 3))  # P Hᵀ S⁻¹
+    for i in range(6):
+        for j in range(3):
+            for m in range(3):
+                K[i, j] += Pp[i, m] * Si[m, j]
+    xn = xp.copy()
+    for i in range(6):
+        for m in range(3):
+            xn[i] += K[i, m] * (z[m] - xp[m])
+    A = np.eye(6)  # I - K H
+    for i in range(6):
+        for j in range(3):
+            A[i, j] -= K[i, j]
+    AP = np.zeros((6, 6))
+    for i in range(6):
+        for j in range(6):
+            for m in range(6):
+                AP[i, j] += A[i, m] * Pp[m, j]
+    KR = np.zeros((6, 3))
+    for i in range(6):
+        for j in range(3):
+            for m in range(3):
+                KR[i, j] += K[i, m] * R[m, j]
+    Pn = np.zeros((6, 6))  # (I - K H) P (I - K H)ᵀ + K R Kᵀ
+    for i in range(6):
+        for j in range(6):
+            v = 0.0
+            for m in range(6):
+                v += AP[i, m] * A[j, m]
+            for m in range(3):
+                v += KR[i, m] * K[j, m]
+            Pn[i, j] = v
+    return xn, Pn
 
 
 def gate_all(X: np.ndarray, P: np.ndarray, t_last: np.ndarray, Z: np.ndarray, t_det: np.ndarray,
@@ -127,7 +177,7 @@ class Track:
 
     def update(self, z: np.ndarray, t: float, accel_var: float, truncated: bool = False) -> None:
         dt = max(t - self.t, 0.0)
-        self.x, self.P = kf_update(*kf_predict(self.x, self.P, cv_F(dt), cv_Q(dt, accel_var)), z, self.R)
+        self.x, self.P = kf_step(self.x, self.P, dt, accel_var, np.asarray(z, np.float64), self.R)
         self.t = t
         self.hits += 1
         self.misses = 0
@@ -153,7 +203,7 @@ class Track:
         for k in range(1, n):
             dt = max(ts[k] - ts[k - 1], 0.0)
             Fs[k - 1], Qs[k - 1] = cv_F(dt), cv_Q(dt, accel_var)
-            x, P = kf_update(*kf_predict(x, P, Fs[k - 1], Qs[k - 1]), zs[k], self.R)
+            x, P = kf_step(x, P, dt, accel_var, zs[k], self.R)
             Xs[k], Ps[k] = x, P
         xs, _, _, _ = rts_smoother(Xs, Ps, Fs, Qs)
         return FinishedTrack(self.id, xs[:, :3], xs[:, 3:], ts, self.mode, self.gen)
