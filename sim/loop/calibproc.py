@@ -47,6 +47,9 @@ class ThreadStage:
     def failures(self) -> int:
         return self.feeder.failures
 
+    def ready(self) -> None:
+        """Made in __init__ already."""
+
     def submit(self, delivery: Delivery) -> Future:
         return self._pool.submit(self.feeder.feed, delivery)
 
@@ -90,6 +93,10 @@ class ProcessStage:
         self._in_a_row = 0
         self._last = None
         self._started = False  # the worker's first message (it starts while the loop builds its world)
+
+    def ready(self) -> None:
+        """Wait for the worker's calibrator (its imports and compiled kernels load meanwhile: ~1 s)."""
+        self._start()
 
     def _start(self) -> None:
         if self._started:

@@ -335,6 +335,8 @@ def _run(targets: Sequence[tuple[Scenario, Path | None]], progress: bool, stop: 
         bar = Progress(n_frames, progress)
         feeds = [_Feed(s, run_dir(s, out_dir), world, *((bar, stream_url) if i == 0 else (None, None)), stage)
                  for i, ((s, out_dir), stage) in enumerate(zip(targets, stages))]
+        for stage in stages:  # a worker's start is part of the build, as a thread's calibrator is
+            stage.ready()
     except BaseException:
         for stage in stages:
             stage.close()

@@ -11,10 +11,12 @@ from __future__ import annotations
 import csv
 import io
 import math
+import time
 from array import array
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import ClassVar
 
 import numpy as np
 
@@ -34,20 +36,30 @@ def _fmt(x: float | str | None) -> str:
 
 @dataclass
 class MetricsWriter:
-    """Appends one row per frame to metrics.csv and flushes it, so an interrupted run keeps its rows."""
+    """Appends one row per frame to metrics.csv, flushed at least every FLUSH_S seconds and at close: an
+    interrupted run (Ctrl-C, SIGTERM) keeps every row, a killed one all but the last FLUSH_S seconds', and a
+    reader (`tail -f`, a live plot) sees the file grow. A flush per row cost ~0.7 ms a frame in the loop:
+    the write gives up the GIL, and the calibrator's thread then holds it."""
+
+    FLUSH_S: ClassVar[float] = 0.5
 
     path: Path
     _file: io.TextIOWrapper = field(init=False)
 
     def __post_init__(self) -> None:
-        self._file = open(self.path, "w", newline="", encoding="utf-8")  # noqa: SIM115 (held open, flushed per row)
+        self._file = open(self.path, "w", newline="", encoding="utf-8")  # noqa: SIM115 (held open, closed by close())
         self._csv = csv.writer(self._file, lineterminator="\n")
         self._csv.writerow(METRICS_COLUMNS)
+        self._file.flush()
+        self._flushed_s = time.monotonic()
 
     def write(self, row: dict) -> None:
         self._csv.writerow([row["frame"], _fmt(row["sim_time_s"]), row["vehicles_fitted"], int(row["ready"]),
                             *(_fmt(row[c]) for c in METRICS_COLUMNS[4:])])
-        self._file.flush()
+        now = time.monotonic()
+        if now - self._flushed_s >= self.FLUSH_S:
+            self._file.flush()
+            self._flushed_s = now
 
     def close(self) -> None:
         self._file.close()
