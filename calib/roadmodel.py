@@ -234,14 +234,18 @@ class RoadModel:
 
     def fit(self, x: np.ndarray, normal: np.ndarray, iterations: int = 3) -> RoadFit | None:
         """The centreline's tangent at the station, starting from the in-plane direction x (3,) unit;
-        normal (3,) unit: the road plane's. Each iteration re-anchors the frame at the last tangent. None
-        with fewer than 3 usable trajectories."""
+        normal (3,) unit: the road plane's. Each iteration re-anchors the frame at the last tangent, until
+        the tangent stays within 1e-9 rad of the frame's x (a fixed point: one more would refit the same
+        coordinates; most fits get there on their second iteration). None with fewer than 3 usable
+        trajectories."""
         fit = None
         for _ in range(iterations):
             new = self._fit_once(x, normal)
             if new is None:
                 return fit
             fit = new
+            if np.linalg.norm(fit.tangent - x) <= 1e-9:
+                break
             x = fit.tangent
         return fit
 

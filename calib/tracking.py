@@ -1,10 +1,10 @@
 """Multi-vehicle tracking: one Kalman filter (constant velocity, 3-D) per track, Mahalanobis gating,
 Hungarian assignment (scipy linear_sum_assignment), birth and death, and an RTS smoother over a finished
-track (the paper's KF-smoothed trajectory). The smoother is filterpy's (rts_smoother); predict and update
-are filterpy.kalman.predict / update for this filter, fused into one compiled step (`kf_step`: F and Q of
-the constant-velocity model and H = [I 0] written out, the Joseph form as filterpy's): they ran ~50 times a
-frame at ~20 us each through numpy and cost more than the rest of the tracker; the states agree with
-filterpy's KalmanFilter to 1e-9 (tested).
+track (the paper's KF-smoothed trajectory). The filter is filterpy.kalman.predict / update and the
+smoother filterpy's rts_smoother, written out as compiled kernels for this model (`kf_step`, `kf_smooth`:
+F and Q of constant velocity and H = [I 0] written out, the Joseph form as filterpy's): through numpy they
+ran ~50 times a frame at ~20 us each and cost more than the rest of the tracker. States and smoothed
+trajectories agree with filterpy's KalmanFilter and rts_smoother to 1e-9 (tested).
 
 Each detection carries its own time (the mean firing time of its points within the revolution), and
 every prediction goes to that time: a vehicle seen early in a sweep and one seen late are each compared
@@ -18,7 +18,6 @@ from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
-from filterpy.kalman import rts_smoother
 from numba import njit
 from scipy.optimize import linear_sum_assignment
 
@@ -113,6 +112,40 @@ def kf_step(x: np.ndarray, P: np.ndarray, dt: float, accel_var: float, z: np.nda
     return xn, Pn
 
 
+@njit(cache=True, nogil=True)
+def kf_smooth(zs: np.ndarray, dts: np.ndarray, P0: np.ndarray, R: np.ndarray, accel_var: float) -> np.ndarray:
+    """The constant-velocity filter over measurements zs (n, 3) taken dts (n - 1,) s apart, from
+    [zs[0], 0] with covariance P0, then filterpy's rts_smoother over it (the states only): (n, 6)."""
+    n = zs.shape[0]
+    xs = np.empty((n, 6))
+    Ps = np.empty((n, 6, 6))
+    xs[0, :3] = zs[0]
+    xs[0, 3:] = 0.0
+    Ps[0] = P0
+    for k in range(1, n):
+        xs[k], Ps[k] = kf_step(xs[k - 1], Ps[k - 1], dts[k - 1], accel_var, zs[k], R)
+    for k in range(n - 2, -1, -1):  # rts_smoother: P_pred = F P Fᵀ + Q, K = P Fᵀ P_pred⁻¹, x += K (x' − F x)
+        F = np.eye(6)
+        for i in range(3):
+            F[i, i + 3] = dts[k]
+        P_pred = F @ Ps[k] @ F.T + cv_Q_nb(dts[k], accel_var)
+        K = Ps[k] @ F.T @ np.linalg.inv(P_pred)
+        xs[k] = xs[k] + K @ (xs[k + 1] - F @ xs[k])
+        Ps[k] = Ps[k] + K @ (Ps[k + 1] - P_pred) @ K.T
+    return xs
+
+
+@njit(cache=True, nogil=True)
+def cv_Q_nb(dt: float, accel_var: float) -> np.ndarray:
+    """cv_Q for compiled code."""
+    Q = np.zeros((6, 6))
+    for i in range(3):
+        Q[i, i] = accel_var * dt**3 / 3
+        Q[i, i + 3] = Q[i + 3, i] = accel_var * dt**2 / 2
+        Q[i + 3, i + 3] = accel_var * dt
+    return Q
+
+
 def gate_all(X: np.ndarray, P: np.ndarray, t_last: np.ndarray, Z: np.ndarray, t_det: np.ndarray,
              accel_var: float, meas_var: float, gate: float | None = None) -> np.ndarray:
     """(T, M) squared Mahalanobis distances of every track's prediction to every detection, each
@@ -194,18 +227,8 @@ class Track:
             zs, ts = zs[whole], ts[whole]
         keep = near_side_inliers(zs, curved=self.params.near_side_curved)
         zs, ts = zs[keep], ts[keep]
-        accel_var = self.params.accel_sigma_mps2**2
-        n = zs.shape[0]
-        Xs, Ps = np.empty((n, 6)), np.empty((n, 6, 6))
-        Fs, Qs = np.empty((n - 1, 6, 6)), np.empty((n - 1, 6, 6))  # Fs[k]: from measurement k to k + 1
-        x, P = np.concatenate([zs[0], np.zeros(3)]), self.P0
-        Xs[0], Ps[0] = x, P
-        for k in range(1, n):
-            dt = max(ts[k] - ts[k - 1], 0.0)
-            Fs[k - 1], Qs[k - 1] = cv_F(dt), cv_Q(dt, accel_var)
-            x, P = kf_step(x, P, dt, accel_var, zs[k], self.R)
-            Xs[k], Ps[k] = x, P
-        xs, _, _, _ = rts_smoother(Xs, Ps, Fs, Qs)
+        dts = np.maximum(np.diff(ts), 0.0)
+        xs = kf_smooth(np.ascontiguousarray(zs, np.float64), dts, self.P0, self.R, self.params.accel_sigma_mps2**2)
         return FinishedTrack(self.id, xs[:, :3], xs[:, 3:], ts, self.mode, self.gen)
 
 

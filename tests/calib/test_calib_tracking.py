@@ -5,11 +5,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from filterpy.common import Q_continuous_white_noise
-from filterpy.kalman import KalmanFilter
+from filterpy.kalman import KalmanFilter, rts_smoother
 
 from calib.detection import Detections
 from calib.params import Wen2023Params
-from calib.tracking import Tracker, cv_F, cv_Q, gate_all, near_side_inliers
+from calib.tracking import Track, Tracker, cv_F, cv_Q, gate_all, near_side_inliers
 
 
 def _dets(points, t_rel):
@@ -116,6 +116,36 @@ def test_tracker_filter_is_filterpys_with_process_noise():
     np.testing.assert_allclose(trk.x, ref.x, rtol=1e-9, atol=1e-9)
     np.testing.assert_allclose(trk.P, ref.P, rtol=1e-9, atol=1e-12)
     assert trk.x[3] == pytest.approx(24.0 + 0.8 * 1.1, abs=1.0)  # about the true speed at the end
+
+
+def test_smoothed_track_is_filterpys_filter_then_rts_smoother():
+    """A finished track's trajectory: filterpy's KalmanFilter over its measurements (uneven intervals, one
+    repeated instant), then filterpy's rts_smoother, to 1e-9; the smoother moves the states (it is on)."""
+    p = Wen2023Params()
+    rng = np.random.default_rng(3)
+    ts = np.cumsum(np.r_[0.0, rng.uniform(0.08, 0.12, 24)])
+    ts[7] = ts[6]  # two detections stamped alike: dt = 0
+    zs = np.column_stack([-30.0 + 22.0 * ts + 0.3 * ts**2, 6.6 + 0.01 * ts, np.full(ts.size, -6.0)])
+    zs += rng.normal(0, 1, zs.shape) * [0.05, 0.002, 0.002]  # sideways within the near-side line's gate
+    trk = Track(0, zs[0], ts[0], "near_side", p)
+    for z, t in zip(zs[1:], ts[1:]):
+        trk.update(z, t, p.accel_sigma_mps2**2)
+    got = trk.smoothed()
+    kf = _filterpy_cv(np.r_[zs[0], 0, 0, 0], trk.P0, p.meas_sigma_m**2)
+    Xs, Ps, Fs, Qs = [kf.x.copy()], [kf.P.copy()], [], []
+    for k in range(1, ts.size):
+        dt = ts[k] - ts[k - 1]
+        Fs.append(_F(dt))
+        Qs.append(_Q(dt, p.accel_sigma_mps2**2))
+        kf.predict(F=Fs[-1], Q=Qs[-1])
+        kf.update(zs[k])
+        Xs.append(kf.x.copy())
+        Ps.append(kf.P.copy())
+    xs, _, _, _ = rts_smoother(np.array(Xs), np.array(Ps), np.array(Fs), np.array(Qs))
+    assert got.positions.shape == (ts.size, 3)  # nothing dropped: every measurement is on the near side
+    np.testing.assert_allclose(got.positions, xs[:, :3], rtol=1e-9, atol=1e-9)
+    np.testing.assert_allclose(got.velocities, xs[:, 3:], rtol=1e-9, atol=1e-9)
+    assert np.abs(got.positions - np.array(Xs)[:, :3]).max() > 1e-3  # smoothed, not just filtered
 
 
 def test_cv_process_noise_composes_over_split_intervals():
