@@ -95,7 +95,7 @@ class SensorConfig:
     dropout: float = num(0.0, 0.0, 1.0)  # probability that a return is lost
     rain_rate_mm_h: float = num(0.0, 0.0, 200.0)  # [mm/h] rain: returns lost with range, near returns (weather.py)
     motion_slice_s: float = num(0.0005, 0.0, 0.1)  # vehicle poses are re-evaluated every slice (0: per column)
-    threads: int = num(2, 1, 64)  # ray-casting threads (embreex releases the GIL)
+    threads: int = num(2, 1, 64)  # ray-casting threads (embreex releases the GIL); frames under 131,072 rays use one
 
 
 @dataclass(frozen=True)

@@ -323,6 +323,8 @@ def test_frames_are_identical_on_any_number_of_threads():
     kw = {"model": "ouster-os1-128", "columns": 1024, "range_noise_m": 0.03, "dropout": 0.05}
     lidars = [make_lidar(road_scene(), threads=n, seed=5, **kw) for n in (1, 2, 3)]
     assert [lidar.parallel_frame for lidar in lidars] == [False, True, True]  # 131,072 rays: split
+    # a smaller frame is cast on one thread whatever sensor.threads asks: a second did not pay
+    assert make_lidar(road_scene(), threads=2, seed=5, **{**kw, "columns": 512}).caster.threads == 1
     frames = [lidar.scan(0.0, R_from_rpy_deg(1.0, -2.0, 3.0), states(0.0, MOVING), states(0.1, MOVING))
               for lidar in lidars]
     assert (frames[0].label == LABEL_VEHICLE).sum() > 100

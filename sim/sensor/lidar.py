@@ -17,8 +17,8 @@ Per frame (the fast path, DESIGN.md):
    background hit; the nearest hit wins;
 3. sensor effects from the one generator: range limits, Gaussian range noise, beam angle jitter, dropout,
    intensity, rain (sim/sensor/weather.py).
-The per-ray passes of 2 and 3 are fused numba kernels (sim/sensor/kernels.py); with threads > 1 the range
-noise is drawn on a pool thread while the vehicles are cast. Frames are bit-identical for any thread count.
+The per-ray passes of 2 and 3 are fused numba kernels (sim/sensor/kernels.py); with threads > 1 (frames of
+≥ PARALLEL_FRAME_MIN_RAYS rays) the range noise is drawn on a pool thread while the vehicles are cast. Frames are bit-identical for any thread count.
 """
 
 from __future__ import annotations
@@ -51,7 +51,9 @@ from sim.world.vehicles import template_keys
 REFLECTIVITY = np.zeros(8, dtype=np.float32)
 REFLECTIVITY[[LABEL_NONE, LABEL_ROAD, LABEL_TERRAIN, LABEL_CLUTTER, LABEL_VEHICLE]] = [0.0, 0.12, 0.3, 0.5, 0.6]
 INTENSITY_REF_RANGE_M = 10.0
-PARALLEL_FRAME_MIN_RAYS = 1 << 17  # frames of fewer rays are not split over threads (only their casts are)
+# frames of fewer rays are cast on one thread, whatever sensor.threads says: a second made an OS1-64 1024×10
+# frame no faster alone (1.3 against 1.2 ms) and twice as slow in the loop, beside the calibrator's thread
+PARALLEL_FRAME_MIN_RAYS = 1 << 17
 
 
 @dataclass(frozen=True, eq=False)
@@ -313,14 +315,13 @@ class Lidar:
         self._off_mid = (self._off.max() + self._off.min()) / 2
         self._off_half = (self._off.max() - self._off.min()) / 2
         # engines, built once
-        self.caster = ParallelCaster(cfg.threads)
+        self.caster = ParallelCaster(cfg.threads if C * B >= PARALLEL_FRAME_MIN_RAYS else 1)
         self.static = SceneCaster(scene, self.origin_world)
         self.vehicles = VehicleCaster(templates)
         self._background: _Background | None = None
         self._slot_of_ray = np.full(C * B, -1, np.int32)  # scratch of kernels.nearest_hits, −1 between frames
-        # the frame's rays in one chunk of whole columns per thread (kernels.frame_returns); small frames in
-        # one, with their noise drawn on this thread (a thread handoff would cost about what it saves)
-        self.parallel_frame = self.caster.threads > 1 and C * B >= PARALLEL_FRAME_MIN_RAYS
+        # the frame's rays in one chunk of whole columns per thread (kernels.frame_returns)
+        self.parallel_frame = self.caster.threads > 1
         n_chunks = self.caster.threads if self.parallel_frame else 1
         self.chunk_cols = np.arange(n_chunks + 1) * C // n_chunks
         self.chunk_bounds = self.chunk_cols * B
