@@ -52,7 +52,7 @@ REFLECTIVITY = np.zeros(8, dtype=np.float32)
 REFLECTIVITY[[LABEL_NONE, LABEL_ROAD, LABEL_TERRAIN, LABEL_CLUTTER, LABEL_VEHICLE]] = [0.0, 0.12, 0.3, 0.5, 0.6]
 INTENSITY_REF_RANGE_M = 10.0
 # frames of fewer rays are cast on one thread, whatever sensor.threads says: a second made an OS1-64 1024×10
-# frame no faster alone (1.3 against 1.2 ms) and twice as slow in the loop, beside the calibrator's thread
+# frame no faster alone (1.3 against 1.2 ms) nor in the loop, where the calibrator's thread wants that core
 PARALLEL_FRAME_MIN_RAYS = 1 << 17
 
 
