@@ -336,7 +336,9 @@ class RoadModel:
         while len(cols) < min(Phi.shape[1], max_cols):
             trials = []
             for c in range(Phi.shape[1]):
-                if c not in cols and (across or c not in _ACROSS):
+                # a term across the road only beside its own (a lane's curvature is the road's, changed
+                # by its offset: lbar s² alone would make the curvature proportional to the offset)
+                if c not in cols and (c not in _ACROSS or (across and c - 1 in cols)):
                     res = self._ls(Phi / scale, L, owner, n, cols + [c])
                     if res is not None:
                         coef, cov, _ = res

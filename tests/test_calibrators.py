@@ -30,7 +30,7 @@ FAMILIES = {  # name: (catalogue scenario, overrides, {calibrator: (final err_de
                        {"wen2023": (3.81614, -1.78658), "centreline": (0.07303, -0.07109)}),
     # a T junction whose first fitted vehicles are crossing traffic: the bootstrap must end on the road the
     # sensor stands beside, not the crossing one 90 deg away
-    "tee": ("tee", {}, {"wen2023": (33.5827, 33.5827), "centreline": (0.12928, -0.12925)}),
+    "tee": ("tee", {}, {"wen2023": (33.5827, 33.5827), "centreline": (0.02123, 0.00569)}),
     "yaw40": ("straight", {"duration_s": 30.0, "mount.yaw_deg": 40.0, "mount.pitch_deg": 10.0, "mount.roll_deg": -6.0},
               {"wen2023": (0.20535, 0.03636), "centreline": (0.00364, 0.00051)}),
 }
