@@ -147,3 +147,21 @@ def test_road_surface_normal_at_the_reference_lane_of_a_twisted_crest_beside_a_v
     # a plane through the same points (what CorridorPlane reported) misses the twist at the lane by
     # atan(0.0002 · 7.5 m) = 0.086 deg: the test would see it
     assert np.degrees(np.arctan(twist * 7.5)) > 0.05
+
+
+def test_a_term_across_the_road_enters_only_beside_its_own():
+    # drives whose curvature grows with their offset (lanes 3 and 12 m out, 1/600 m at 7.5 m): lbar s² alone
+    # explains them best (it entered alone before), but a lane's curvature is the road's changed by its
+    # offset, so s² must be in too
+    rng = np.random.default_rng(4)
+    model = RoadModel()
+    s = np.arange(-60.0, 60.0, 2.5)
+    for k in range(16):
+        off = (3.0, 12.0)[k % 2]
+        p = _lane(lambda u, off=off: u * off / (7.5 * 600.0), off, s, rng)
+        for half in (s < -14.0, s > 14.0):
+            model.add(p[half], k * 3.0 + s[half] / SPEED_MPS)
+    model.fit(X, UP)
+    for across in (2, 4, 6):
+        assert across not in model.columns or across - 1 in model.columns, model.columns
+    assert 1 in model.columns  # the road bends
