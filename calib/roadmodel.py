@@ -142,6 +142,9 @@ def _slope_row(lbar: float, s0: float) -> np.ndarray:
 
 _KINK = (3, 4)  # the columns that carry s0
 _ACROSS = (2, 4, 6)  # the columns that vary with a lane's offset
+# s³ and s⁴ bend both sides of the station: beside a kink they carry one side's shape across the blind
+# zone into the other
+_GLOBAL_HIGH = (5, 6, 7)
 _T95 = (12.71, 4.30, 3.18, 2.78, 2.57, 2.45, 2.36, 2.31, 2.26, 2.23, 2.20, 2.18, 2.16, 2.14, 2.13, 2.12, 2.11,
         2.10, 2.09, 2.09, 2.08, 2.07, 2.07, 2.06, 2.06, 2.06, 2.05, 2.05, 2.05, 2.04, 1.96)  # t(0.975, dof)
 
@@ -338,7 +341,8 @@ class RoadModel:
             for c in range(Phi.shape[1]):
                 # a term across the road only beside its own (a lane's curvature is the road's, changed
                 # by its offset: lbar s² alone would make the curvature proportional to the offset)
-                if c not in cols and (c not in _ACROSS or (across and c - 1 in cols)):
+                if c not in cols and (c not in _ACROSS or (across and c - 1 in cols)) and not (
+                        c in _GLOBAL_HIGH and any(k in cols for k in _KINK)):
                     res = self._ls(Phi / scale, L, owner, n, cols + [c])
                     if res is not None:
                         coef, cov, _ = res

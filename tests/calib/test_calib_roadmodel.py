@@ -63,8 +63,9 @@ def test_arc_tangent_at_the_station_from_tracks_broken_by_the_blind_zone(radius_
 
 def test_s_curve_inflection_off_the_station_is_found_in_the_blind_zone():
     # curvature +1/250 before s0 = 3 m, -1/250 after: the heading's extreme is 3/250 rad (0.69 deg) from the
-    # tangent at the station, which a curvature jump fixed at s = 0 would report (measured here: 0.06 deg;
-    # what remains is the polynomial's limit over the 50 m window)
+    # tangent at the station, which a curvature jump fixed at s = 0 would report (measured here: 0.12 deg,
+    # the polynomial's limit over the 50 m window: 0.06 while s⁴ could join the kink, which carried one
+    # side's shape into the other on real S-curves, the catalogue's 0.20 deg off)
     rng = np.random.default_rng(2)
     model = RoadModel()
     s0, R = 3.0, 250.0
@@ -72,7 +73,7 @@ def test_s_curve_inflection_off_the_station_is_found_in_the_blind_zone():
     fit = model.fit(_rotz(1.0) @ X, UP)
     truth_heading = 0.0  # heading(0) = 0 by construction
     err = abs(np.degrees(np.arctan2(fit.tangent[1], fit.tangent[0])) - truth_heading)
-    assert err < 0.1
+    assert err < 0.15  # well within the 0.69 deg a jump fixed at the station would miss by
 
 
 def test_a_lane_change_is_left_out_of_the_shape():
