@@ -109,7 +109,9 @@ class Estimate:
     R               : (3, 3) float64 R_road_sensor; identity before the first estimate (never NaN)
     roll_deg, pitch_deg, yaw_deg : Euler angles of R, Z-Y-X intrinsic, degrees
     vehicles_fitted : vehicles whose direction was accepted since the start (or the last mount change)
-    uncertainty_deg : 1-sigma angular uncertainty of R, degrees (180.0 before the first estimate)
+    uncertainty_deg : the calibrator's bound on the rotation-angle error of R, degrees (180.0 before the
+                      first estimate); centreline: the error stays below it in ~90 % of the shipped
+                      stress plans' cells; wen2023: the 1-sigma of its direction statistics
     oracle          : True when detections came from ground-truth instance labels (ablation only)
     """
 

@@ -19,7 +19,7 @@ from typing import Any
 import numpy as np
 
 from calib.api import Estimate, Scan
-from calib.directions import DirectionStats, track_direction
+from calib.directions import DirectionStats, angle_deg, track_direction
 from calib.frame import euler_rpy_deg, road_frame
 from calib.frontend import Frontend
 from calib.params import CentrelineParams
@@ -50,6 +50,7 @@ class Centreline:
         self._fit = None
         self._lane_m: float | None = None  # lateral offset of the reference lane's centre from the fit, m
         self._band: tuple[float, float] | None = None  # the road surface's lateral band (RoadModel.surface_band)
+        self._spread = (0.0, 0.0)  # the road model's tangent spread (RoadModel.tangent_spread_deg), degrees
         self._fitted = 0
         self._surface = RoadSurface(seed=p.seed)
         self._gen_stamps: list[float] = []  # when the road model reached generation 1, 2 (see _track_gen)
@@ -74,6 +75,7 @@ class Centreline:
         self._fit = None
         self._lane_m = None
         self._band = None
+        self._spread = (0.0, 0.0)
         self._fitted = 0
         self._surface.reset()
         self._gen_stamps = []
@@ -122,6 +124,7 @@ class Centreline:
             # (only a new fit or a new trajectory moves them: not recomputed per frame)
             self._lane_m = None if self._fit is None else self._road.reference_offset_m(self._fit)
             self._band = None if self._fit is None else self._road.surface_band(self._fit)
+            self._spread = (0.0, 0.0) if self._fit is None else self._road.tangent_spread_deg(self._fit, ground.normal)
             # generations: 1 once a fit exists (tracked points then follow its shape), 2 once a fit rests
             # on generation-1 tracks; older tracks' points are superseded (RoadModel.fit)
             if self.params.own_heading and self._trusted() and len(self._gen_stamps) < 2 and (
@@ -216,12 +219,44 @@ class Centreline:
         self._straight.extend([(True, dist) for _, dist in chosen])
         return True
 
+    def _uncertainty_deg(self, normal: np.ndarray, on_surface: bool) -> float:
+        """The error bound of the estimate, degrees: the in-plane (yaw) and tilt parts added in quadrature,
+        each from what the calibrator itself sees (calibrated on the shipped stress plans: the error stays
+        below it in about 90 % of cells).
+
+        X: the road model's own standard error and misfit, how far its tangent turns when the window is
+        scaled or a fifth of the trajectories is left out (RoadModel.tangent_spread_deg: the blind zone on a
+        bend's entry or exit, few or influential vehicles), and its disagreement with the per-vehicle
+        direction statistics (an independent estimate of the same direction: a model locked onto the wrong
+        shape disagrees with the vehicles' own lines); before a road model, the statistics' standard error.
+        Z: the surface's standard error at the reference lane; where the RANSAC plane lies within three
+        standard errors of the surface either could be the road's, so their difference counts too. A plane
+        alone pins its normal no better than its inlier band over the distance it is fitted to."""
+        p = self.params
+        g = self._front.ground.normal
+        if self._fit is None:
+            yaw_deg = self._dirs.spread_deg()
+        else:
+            x_dirs = self._dirs.mean()
+            t = self._fit.tangent
+            disagree_deg = 0.0 if x_dirs is None else angle_deg(x_dirs, t if x_dirs @ t >= 0 else -t)
+            yaw_deg = float(np.sqrt(self._fit.sigma_deg() ** 2 + self._spread[0] ** 2 + self._spread[1] ** 2
+                                    + disagree_deg ** 2))
+        if on_surface:
+            stat_deg = self._surface.normal_sigma_deg(self._lane_m * self._fit.y)
+            plane_deg = angle_deg(normal, g) if g is not None else 0.0
+            tilt_deg = float(np.hypot(stat_deg, plane_deg if plane_deg <= 3.0 * stat_deg else 0.0))
+        else:
+            tilt_deg = float(np.degrees(p.ransac_threshold_m / p.ground_max_range_m))
+        return float(np.hypot(yaw_deg, tilt_deg))
+
     def _estimate(self, fr, events) -> Estimate:
         p = self.params
         x = self._x()
         ground = self._front.ground
         normal = ground.normal
-        if self._lane_m is not None and self._surface.ready:
+        on_surface = self._lane_m is not None and self._surface.ready
+        if on_surface:
             # the carriageway's own surface at the reference lane's station, not every plane the sensor sees
             normal = self._surface.normal_at(self._lane_m * self._fit.y)
         if x is not None and normal is not None:
@@ -230,8 +265,7 @@ class Centreline:
         ready = self._has_estimate and normal is not None and self._dirs.count >= p.min_vehicles
         if self._has_estimate:
             roll, pitch, yaw = euler_rpy_deg(self._R)
-            spread = self._dirs.spread_deg() if self._fit is None else self._fit.sigma_deg()
-            unc = float(np.hypot(spread, ground.sigma_deg())) if ready else 180.0
+            unc = self._uncertainty_deg(normal, on_surface) if ready else 180.0
         else:
             roll = pitch = yaw = 0.0
             unc = 180.0

@@ -163,6 +163,7 @@ class RoadModel:
         self.tracks: deque = deque(maxlen=max_tracks)
         self.times: deque = deque(maxlen=max_tracks)
         self.gens: deque = deque(maxlen=max_tracks)
+        self._leave_out: tuple[int, int] | None = None  # (fold, folds): tracks i % folds == fold left out
 
     def reset(self) -> None:
         self.tracks.clear()
@@ -186,11 +187,15 @@ class RoadModel:
 
     def _current(self) -> list[tuple[np.ndarray, np.ndarray]]:
         """(positions, times) of the kept trajectories of the newest generation that has min_gen_tracks
-        of them (and newer)."""
+        of them (and newer); without the jackknife fold being left out (see `tangent_spread_deg`)."""
         kept = list(zip(self.tracks, self.times))
         for g in sorted(set(self.gens), reverse=True):
             if self.count_gen(g) >= self.min_gen_tracks:
-                return [pt for pt, k in zip(kept, self.gens) if k >= g]
+                kept = [pt for pt, k in zip(kept, self.gens) if k >= g]
+                break
+        if self._leave_out is not None:
+            fold, folds = self._leave_out
+            kept = [pt for i, pt in enumerate(kept) if i % folds != fold]
         return kept
 
     def surface_band(self, fit: RoadFit, inward_m: float = 0.3, outward_m: float = 1.5) -> tuple[float, float] | None:
@@ -251,6 +256,41 @@ class RoadModel:
                 break
             x = fit.tangent
         return fit
+
+    def tangent_spread_deg(self, fit: RoadFit, normal: np.ndarray, windows: tuple[float, ...] = (0.8, 1.4),
+                           folds: int = 5) -> tuple[float, float]:
+        """How far the station's tangent moves with what the model is given, degrees, in the road plane:
+        (model, jackknife). model: the largest turn of the tangent when the window is scaled by `windows`
+        (a shape the basis does not hold, a bend's entry or exit, makes the extrapolation across the blind
+        zone depend on how far the fit reaches); jackknife: the delete-a-group standard error over `folds`
+        deterministic folds of the kept trajectories (few or influential trajectories). 0.0 where a refit
+        has fewer than 3 trajectories. Each refit is one iteration anchored at the fit's own tangent (it has
+        converged there: a re-anchoring would move it by less than the spreads measured)."""
+        def turn_deg(other: RoadFit | None) -> float | None:
+            if other is None:
+                return None
+            c = float(np.cross(fit.tangent, other.tangent) @ normal)
+            return float(np.degrees(np.arcsin(np.clip(c, -1.0, 1.0))))
+
+        columns, window = getattr(self, "columns", None), self.window_m
+        try:
+            model = []
+            for k in windows:
+                self.window_m = window * k
+                model.append(turn_deg(self.fit(fit.tangent, normal, iterations=1)))
+            self.window_m = window
+            jack = []
+            for fold in range(folds):
+                self._leave_out = (fold, folds)
+                jack.append(turn_deg(self.fit(fit.tangent, normal, iterations=1)))
+        finally:
+            self.window_m, self._leave_out = window, None
+            if columns is not None:
+                self.columns = columns
+        model_deg = max((abs(t) for t in model if t is not None), default=0.0)
+        j = np.array([t for t in jack if t is not None])
+        jack_deg = float(np.sqrt((j.size - 1) / j.size * np.sum((j - j.mean()) ** 2))) if j.size >= 2 else 0.0
+        return model_deg, jack_deg
 
     def _fit_once(self, x: np.ndarray, normal: np.ndarray) -> RoadFit | None:
         coords, y = self._frame_coords(x, normal)

@@ -130,6 +130,20 @@ class RoadSurface:
         var_bent = np.linalg.inv(A[np.ix_(bent, bent)])[2, 2]
         return bool(var_bent <= 10.0 * var_plane)
 
+    def normal_sigma_deg(self, p: np.ndarray) -> float:
+        """1-sigma of `normal_at(p)`, degrees, p (3,) sensor frame: from the fit's residual variance, both
+        slopes at p (0.0 before the surface is ready)."""
+        if self._coef is None:
+            return 0.0
+        terms = [k for k in range(5) if self._coef[k] != 0.0]
+        M = self._ata[np.ix_(terms, terms)]
+        c = self._coef[terms]
+        sse = max(self._zz - 2.0 * c @ self._atz[terms] + c @ M @ c, 0.0)
+        cov = np.linalg.inv(M) * sse / max(self._n - len(terms), 1)
+        u, v = (self._axes[:2] @ p) / _SCALE_M
+        rows = np.array([[0.0, 1.0, 0.0, v, 2.0 * u], [0.0, 0.0, 1.0, u, 0.0]])[:, terms] / _SCALE_M  # d/ds, d/dl
+        return float(np.degrees(np.sqrt(max(np.trace(rows @ cov @ rows.T), 0.0))))
+
     def normal_at(self, p: np.ndarray) -> np.ndarray | None:
         """(3,) unit upward normal of the surface above the sensor-frame point p (3,), or None before the
         surface is ready."""

@@ -5,7 +5,7 @@ INPUT is a folder of PCD or KITTI `.bin` frames (calib/recorded.py reads them). 
   est_roll_deg, est_pitch_deg, est_yaw_deg, uncertainty_deg`; est columns empty until the first estimate),
   flushed per row;
 - `estimate.json`: the input, the calibrator and its parameters, frames read, `complete`, and `final`
-  (roll/pitch/yaw in degrees, uncertainty_deg 1-sigma, vehicles_fitted, `R_road_sensor` row-major; null
+  (roll/pitch/yaw in degrees, uncertainty_deg the calibrator's error bound (calib.api.Estimate), vehicles_fitted, `R_road_sensor` row-major; null
   when no estimate was reached);
 - `recording.rrd`: the scan calibrated with the estimate, the estimated sensor axes, the raw scan under
   them (hidden at first), tracks and trajectories, and the angle series.
@@ -119,7 +119,7 @@ def _blueprint():
             ),
             rrb.Vertical(
                 *[rrb.TimeSeriesView(origin=f"plots/{a}", name=f"{a} (deg), estimated") for a in ANGLES],
-                rrb.TimeSeriesView(origin="plots/uncertainty_deg", name="uncertainty (deg, 1-sigma)"),
+                rrb.TimeSeriesView(origin="plots/uncertainty_deg", name="uncertainty (deg, error bound)"),
                 rrb.TimeSeriesView(origin="plots/vehicles_fitted", name="vehicles fitted"),
             ),
             column_shares=[3, 2],
@@ -215,7 +215,7 @@ def describe(result: CalibrateResult) -> str:
         lines.append(
             "  "
             + "  ".join(f"{a} {getattr(est, f'{a}_deg'):+.4f}" for a in ANGLES)
-            + f" deg, uncertainty {est.uncertainty_deg:.4f} deg (1-sigma rotation angle)"
+            + f" deg, uncertainty {est.uncertainty_deg:.4f} deg (bound on the rotation angle's error)"
         )
     lines.append(
         f"outputs in {result.out_dir}: estimates.csv, estimate.json"

@@ -1,0 +1,41 @@
+"""The default calibrator's uncertainty_deg on simulated cells of the shipped curves plan (issue 8): a gross
+failure reports a bound that covers it, a good fit a bound near its error. Deterministic (same scenario and
+seed, same scans); the bounds asserted are the physics of each case, not the measured values."""
+
+from __future__ import annotations
+
+import dataclasses
+
+from calib_sim import shared_run
+
+from sim.stress.cells import expand
+from sim.stress.plan import load_plan
+from tools.cli import catalogue_dir, find_scenario
+
+ISSUE_TARGET_DEG = 0.05  # the accuracy issue 8 asks of every cell
+
+
+def _curves_cell(kind: str, radius_m: float, station_m: float, offset_m: float):
+    """The centreline cell of the shipped curves plan (scenarios/stress/curves.toml) with these values, at the
+    plan's seed."""
+    plan = load_plan(catalogue_dir() / "stress" / "curves.toml", find_base=find_scenario)
+    want = {"road.kind": kind, "road.radius_m": radius_m, "mount.station_m": station_m, "mount.offset_m": offset_m,
+            "calibrator.name": "centreline"}
+    (cell,) = [c for c in expand(plan) if all(c.values.get(k) == v for k, v in want.items())]
+    return dataclasses.replace(cell.scenario, seed=plan.seeds[0])
+
+
+def test_a_gross_failure_on_a_tight_bend_reports_a_large_bound():
+    # a 100 m bend, the mount inside it at the apex: the road model ends degrees off (few vehicles, a bend
+    # the blind zone hides); the vehicles' own directions disagree with it by as much, and the bound says so
+    r = shared_run(_curves_cell("arc", 100.0, 120.0, -10.0), ("centreline",))["centreline"]
+    assert r["ready"] and r["err_deg"] > 1.0  # the failure this test is about (if it is fixed, pick another)
+    assert r["unc_deg"] >= r["err_deg"]
+
+
+def test_a_good_fit_on_a_gentle_bend_reports_a_bound_near_its_error():
+    # a 400 m bend at its apex, mount outside: the estimate is good, and its bound stays within a few
+    # tenths of a degree (a blanket bound would not)
+    r = shared_run(_curves_cell("arc", 400.0, 120.0, 6.0), ("centreline",))["centreline"]
+    assert r["ready"] and r["err_deg"] < ISSUE_TARGET_DEG
+    assert r["err_deg"] <= r["unc_deg"] <= 0.3
