@@ -27,6 +27,8 @@ from calib.roadmodel import RoadModel
 from calib.roadsurface import RoadSurface
 
 MOUNT_CHANGE = "mount change detected"
+SPREAD_GROWTH = 0.25  # the tangent spread is measured again when the fit's trajectories grew by this fraction
+SPREAD_EVERY_S = 10.0  # [s] or this long after it was last measured
 MOVEMENT_DEG = 10.0  # [deg] straight drives this close in direction are one movement (bootstrap)
 SURFACE_WINDOW_M = 30.0  # [m] along the road: the surface is a local model of the station's neighbourhood
 
@@ -51,6 +53,7 @@ class Centreline:
         self._lane_m: float | None = None  # lateral offset of the reference lane's centre from the fit, m
         self._band: tuple[float, float] | None = None  # the road surface's lateral band (RoadModel.surface_band)
         self._spread = (0.0, 0.0)  # the road model's tangent spread (RoadModel.tangent_spread_deg), degrees
+        self._spread_at = (-np.inf, 0)  # (scan stamp s, fitted trajectories) when it was measured
         self._fitted = 0
         self._surface = RoadSurface(seed=p.seed)
         self._gen_stamps: list[float] = []  # when the road model reached generation 1, 2 (see _track_gen)
@@ -76,6 +79,7 @@ class Centreline:
         self._lane_m = None
         self._band = None
         self._spread = (0.0, 0.0)
+        self._spread_at = (-np.inf, 0)
         self._fitted = 0
         self._surface.reset()
         self._gen_stamps = []
@@ -102,6 +106,14 @@ class Centreline:
         """Road-model generation a track was tracked with (born at born_s, scan stamp seconds)."""
         return sum(1 for t in self._gen_stamps if t <= born_s)
 
+    def _spread_due(self, stamp: float) -> bool:
+        """The tangent spread is measured again once the fit rests on SPREAD_GROWTH more trajectories than
+        when it was last measured, or SPREAD_EVERY_S later: with few vehicles on every one (where it moves
+        most), in dense traffic not on each of the dozens a minute (it cost as much as the rest of the
+        calibrator)."""
+        t, n = self._spread_at
+        return self._fit.tracks >= (1.0 + SPREAD_GROWTH) * n or stamp - t >= SPREAD_EVERY_S
+
     def _x(self) -> np.ndarray | None:
         """The current travel direction: the road model's tangent, else the per-vehicle statistics."""
         return self._fit.tangent if self._fit is not None else self._dirs.mean()
@@ -124,7 +136,11 @@ class Centreline:
             # (only a new fit or a new trajectory moves them: not recomputed per frame)
             self._lane_m = None if self._fit is None else self._road.reference_offset_m(self._fit)
             self._band = None if self._fit is None else self._road.surface_band(self._fit)
-            self._spread = (0.0, 0.0) if self._fit is None else self._road.tangent_spread_deg(self._fit, ground.normal)
+            if self._fit is None:
+                self._spread = (0.0, 0.0)
+            elif self._spread_due(fr.stamp):  # seven refits: not on every vehicle once there are many
+                self._spread = self._road.tangent_spread_deg(self._fit, ground.normal)
+                self._spread_at = (fr.stamp, self._fit.tracks)
             # generations: 1 once a fit exists (tracked points then follow its shape), 2 once a fit rests
             # on generation-1 tracks; older tracks' points are superseded (RoadModel.fit)
             if self.params.own_heading and self._trusted() and len(self._gen_stamps) < 2 and (
