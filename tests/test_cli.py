@@ -157,6 +157,7 @@ def test_bench_without_a_name_runs_every_bench_in_turn_with_its_json(capsys, mon
     # loop: one frame per case (0.1 s at 10 Hz), recording off and on for both scenarios
     assert loop["case"] == "os1-128 2048x10, ~40 vehicles, recording off"
     assert [c["frames"] for c in loop["cases"]] == [1, 1, 1, 1]
+    assert all(len(c["loop_s_runs"]) == 3 and c["loop_s"] == sorted(c["loop_s_runs"])[1] for c in loop["cases"])
     assert [c["case"].endswith(("recording off", "recording on")[i % 2]) for i, c in enumerate(loop["cases"])] == [True] * 4
     assert {c["rays"] for c in loop["cases"]} == {64 * 1024, 128 * 2048}
     assert all(c["sim_s"] == pytest.approx(0.1) for c in loop["cases"])

@@ -11,12 +11,13 @@ costs of the same stages:
   record — (recording on only) the raw scan logged as one rerun Points3D per logged frame.
 ratio = loop wall time / baseline; realtime_factor = simulated seconds / loop wall seconds;
 raw_casts_per_frame = loop wall time per frame / the raw cast above (issue 10's yardstick, with its targets:
-<= 0.5 recording off, <= 0.7 recording on).
+<= 0.5 recording off, <= 0.7 recording on). The loop runs --repeats times (3) per case; the median run is
+reported and every run's wall time listed (loop_s_runs).
 
 Cases: the default scenario (scenarios/straight.toml) and OS1-128 2048×10 with ~40 vehicles (a 3+3-lane
 two-way road at 4000 veh/h per direction), each with recording off (the headline) and on.
 
-    python -m tools.bench_loop [--duration S | --frames N] [--json]
+    python -m tools.bench_loop [--duration S | --frames N] [--repeats N] [--json]
 """
 
 from __future__ import annotations
@@ -122,7 +123,7 @@ def _raw_calib_record_s(frame, columns: int, reps: int = 7) -> tuple[float, floa
     return float(np.median(calib)), float(np.median(record))
 
 
-def bench_case(name: str, scenario, rrd: bool, runs_in: str = "thread") -> dict:
+def bench_case(name: str, scenario, rrd: bool, runs_in: str = "thread", repeats: int = 3) -> dict:
     from sim.config import with_overrides
     from sim.loop.run import build_world, run_scenario, seeds
 
@@ -133,16 +134,19 @@ def bench_case(name: str, scenario, rrd: bool, runs_in: str = "thread") -> dict:
     world.lidar.close()
     cast_samples = _raw_cast_samples_s(raw_scene, origins, dirs)
     calib_s, record_s = _raw_calib_record_s(frame, world.lidar.columns)
-    with tempfile.TemporaryDirectory() as tmp:
-        result = run_scenario(scenario, Path(tmp), progress=False)
-    # the raw cast is timed before and after the loop: the machine's load may change during it
+    runs = []
+    for _ in range(repeats):  # one run's time moves by ±15 % on this shared machine: the median run's
+        with tempfile.TemporaryDirectory() as tmp:
+            runs.append(run_scenario(scenario, Path(tmp), progress=False).summary)
+    # the raw cast is timed before and after the loops: the machine's load may change during them
     cast_s = float(np.median(cast_samples + _raw_cast_samples_s(raw_scene, origins, dirs)))
-    s = result.summary
+    s = sorted(runs, key=lambda r: r["wall_s"])[len(runs) // 2]
     frames = s["frames"]
     logged = -(-frames // scenario.output.rrd_every_n_frames) if rrd else 0
     baseline_s = sumo_s + frames * (cast_s + calib_s) + logged * record_s
     return {"case": f"{name}, recording {'on' if rrd else 'off'}", "frames": frames, "rays": len(dirs),
             "vehicles_on_road": vehicles, "sim_s": s["sim_duration_s"], "loop_s": s["wall_s"],
+            "loop_s_runs": [r["wall_s"] for r in runs],
             "realtime_factor": s["realtime_factor"], "stage_s": s["stage_wall_s"],
             "raw_cast_ms": round(cast_s * 1e3, 2),
             "raw_casts_per_frame": round(s["wall_s"] / max(frames, 1) / cast_s, 3),
@@ -157,13 +161,16 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--frames", type=int, help="LiDAR frames per case instead of --duration (10 Hz), as "
                         "the other benches take it: `roadcal bench --json --frames 1` is a quick run of all")
     parser.add_argument("--json", action="store_true", help="print one JSON object of the figures")
+    parser.add_argument("--repeats", type=int, default=3, help="loop runs per case; the median run is reported")
     parser.add_argument("--runs-in", choices=("thread", "process"), default="thread",
                         help="where the calibrator works (calibrator.runs_in; default thread)")
     args = parser.parse_args(argv)
     if args.frames is not None and args.frames < 1:
         parser.error(f"--frames {args.frames}: must be >= 1")
+    if args.repeats < 1:
+        parser.error(f"--repeats {args.repeats}: must be >= 1")
     duration_s = args.frames / 10.0 if args.frames is not None else args.duration  # both cases run at 10 Hz
-    cases = [bench_case(name, scenario, rrd, args.runs_in) for name, scenario in _scenarios(duration_s)
+    cases = [bench_case(name, scenario, rrd, args.runs_in, args.repeats) for name, scenario in _scenarios(duration_s)
              for rrd in (False, True)]
     head = next(c for c in cases if c["case"] == HEADLINE)
     if args.json:
