@@ -6,6 +6,7 @@ import csv
 import json
 import os
 import signal
+import statistics
 import subprocess
 import sys
 import time
@@ -193,6 +194,9 @@ def test_smoke_plan_writes_every_output(smoke):
         summary = json.loads((out / r["run_dir"] / "summary.json").read_text())
         assert summary["complete"] and summary["calibrator"].startswith(c.values["calibrator.name"])
         assert float(r["err_deg"]) == pytest.approx(summary["final"]["err_deg"], abs=1e-6)
+        # the calibrator's own uncertainty at the end, beside its error
+        assert float(r["uncertainty_deg"]) == pytest.approx(summary["final"]["uncertainty_deg"], abs=1e-6)
+        assert float(r["uncertainty_deg"]) > 0
         assert int(r["vehicles_fitted"]) == summary["vehicles_fitted"] >= 1
         assert float(r["rmse_calibrated_m"]) < float(r["rmse_uncalibrated_m"])  # 2.5 deg of yaw uncorrected
         assert (out / r["run_dir"] / "metrics.csv").is_file() and (out / r["run_dir"] / "scenario.toml").is_file()
@@ -200,6 +204,13 @@ def test_smoke_plan_writes_every_output(smoke):
     summary_md = (out / "summary.md").read_text()
     for c in cells:
         assert f"| {c.id} | {c.values['mount.height_m']} | {c.values['calibrator.name']} | 1/1 |" in summary_md
+    # per axis value: how many runs' errors lie within their own uncertainty, and the median ratio
+    for name in {c.values["calibrator.name"] for c in cells}:
+        mine = [r for r in rows if r["calibrator.name"] == name]
+        covered = sum(float(r["err_deg"]) <= float(r["uncertainty_deg"]) for r in mine)
+        ratio = statistics.median(float(r["err_deg"]) / float(r["uncertainty_deg"]) for r in mine)
+        line = next(x for x in summary_md.splitlines() if x.startswith(f"| {name} | "))
+        assert line.endswith(f"| {covered}/{len(mine)} | {ratio:.2f} |"), line
     png = out / "heatmap_mount.height_m_vs_calibrator.name.png"
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 

@@ -23,12 +23,15 @@ def cell_stats(plan: Plan, cells: list[Cell], rows: list[dict[str, Any]]) -> lis
     for cell in cells:
         rs = by_cell.get(cell.id, [])
         errs = [r["err_deg"] for r in rs if r["status"] == "ok" and r["err_deg"] is not None]
+        both = [(r["err_deg"], r["uncertainty_deg"]) for r in rs if r["status"] == "ok" and r["err_deg"] is not None
+                and r.get("uncertainty_deg")]
         stats.append({
             "cell": cell, "runs": len(rs), "ok": sum(r["status"] == "ok" for r in rs),
             "estimated": len(errs),
             "median_err_deg": statistics.median(errs) if errs else None,
             "worst_err_deg": max(errs) if errs else None,
             "passed": sum(passes(r, plan.passing.err_deg, plan.passing.converged_within_vehicles) for r in rs),
+            "covered": sum(e <= u for e, u in both), "err_over_unc": [e / u for e, u in both],
         })
     return stats
 
@@ -65,16 +68,20 @@ def summary_markdown(plan: Plan, stats: list[dict[str, Any]]) -> str:
         lines.append("| " + " | ".join(cols) + " |")
     # where it goes wrong: per value of each varied axis, over the cells with that value
     for axis in (a for a in axes if len(plan.values_of(a)) > 1):
-        lines += ["", f"## by `{axis}`", "", "| value | cells | median of cell medians [deg] | worst [deg] | pass |",
-                  "|---|---|---|---|---|"]
+        lines += ["", f"## by `{axis}`", "",
+                  ("| value | cells | median of cell medians [deg] | worst [deg] | pass | err ≤ uncertainty | "
+                   "median err / uncertainty |"), "|---|---|---|---|---|---|---|"]
         for value in dict.fromkeys(format_value(v) for v in plan.values_of(axis)):
             group = [s for s in stats if format_value(s["cell"].values[axis]) == value]
             meds = [s["median_err_deg"] for s in group if s["median_err_deg"] is not None]
             worst = [s["worst_err_deg"] for s in group if s["worst_err_deg"] is not None]
             runs, passed = sum(s["runs"] for s in group), sum(s["passed"] for s in group)
+            ratios = [q for s in group for q in s["err_over_unc"]]
+            covered = f"{sum(s['covered'] for s in group)}/{len(ratios)}" if ratios else "–"
             lines.append(f"| {value} | {len(group)} | {_deg(statistics.median(meds) if meds else None)} | "
                          f"{_deg(max(worst) if worst else None)} | "
-                         f"{f'{passed}/{runs}' if plan.passing.any else '–'} |")
+                         f"{f'{passed}/{runs}' if plan.passing.any else '–'} | {covered} | "
+                         f"{f'{statistics.median(ratios):.2f}' if ratios else '–'} |")
     return "\n".join(lines) + "\n"
 
 

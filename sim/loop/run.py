@@ -252,6 +252,7 @@ class _Feed:
         self.rows = RowLog()  # compact: a list of row dicts grew ~1 KB a frame (18 MB per hour at 5 Hz)
         self.max_in_view = 0
         self.calibrate_s = 0.0
+        self.uncertainty_deg: float | None = None  # the last scored frame's estimate's
         self.failure = ""  # set once the calibrator failed max_consecutive_failures frames in a row
         self.pending: _Frame | None = None
 
@@ -276,6 +277,7 @@ class _Feed:
 
         outcome = f.estimate.result()
         est = outcome.estimate
+        self.uncertainty_deg = float(est.uncertainty_deg)
         self.calibrate_s += outcome.seconds
         limit = self.scenario.calibrator.max_consecutive_failures
         if outcome.failures_in_a_row >= limit and not self.failure:
@@ -418,7 +420,7 @@ def _summary(scenario: Scenario, scoring: _Feed, clock: StageClock, build_s: flo
     if last is not None and last["ready"]:
         final = {"est": {f"{a}_deg": last[f"est_{a}_deg"] for a in ("roll", "pitch", "yaw")},
                  "true": {f"{a}_deg": last[f"true_{a}_deg"] for a in ("roll", "pitch", "yaw")},
-                 "err_deg": last["err_deg"]}
+                 "err_deg": last["err_deg"], "uncertainty_deg": scoring.uncertainty_deg}
     return {
         "name": scenario.name,
         "seed": scenario.seed,

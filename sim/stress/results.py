@@ -16,7 +16,7 @@ from typing import Any
 from sim.stress.cells import format_value
 
 ERROR_FILE = "error.txt"
-METRIC_COLUMNS = ("err_deg", "err_roll_deg", "err_pitch_deg", "err_yaw_deg", "converged_after_vehicles",
+METRIC_COLUMNS = ("err_deg", "err_roll_deg", "err_pitch_deg", "err_yaw_deg", "uncertainty_deg", "converged_after_vehicles",
                   "vehicles_fitted", "rmse_uncalibrated_m", "rmse_calibrated_m")
 TAIL_COLUMNS = ("wall_s", "status", "error", "run_dir")
 
@@ -60,6 +60,7 @@ def read_row(folder: Path) -> dict[str, Any]:
     final = summary.get("final")
     if final:
         row["err_deg"] = final["err_deg"]
+        row["uncertainty_deg"] = final.get("uncertainty_deg")  # the calibrator's own, at the end
         for axis in ("roll", "pitch", "yaw"):  # signed est - true
             row[f"err_{axis}_deg"] = final["est"][f"{axis}_deg"] - final["true"][f"{axis}_deg"]
     pos = summary.get("positioning", {})
