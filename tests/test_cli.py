@@ -144,7 +144,7 @@ def test_bench_without_a_name_runs_every_bench_in_turn_with_its_json(capsys, mon
     for c in raycast["cases"]:
         assert c["rays"] == (128 * 2048 if "os1-128" in c["case"] else 64 * 1024)
         assert 0 < c["vehicle_points"] < c["points"] <= c["rays"] and c["triangles"] > 0
-    assert sorted(c["threads"] for c in raycast["cases"]) == [1, 2, 2]
+    assert sorted(c["threads"] for c in raycast["cases"]) == [1, 1, 2]
     one, two = (next(c for c in raycast["cases"] if c["case"] == f"os1-128 2048x10, 40 vehicles, {n}")
                 for n in ("1 thread", "2 threads"))
     assert one["raw_ms"] == two["raw_ms"]  # one raw cast timed in turn with both scans

@@ -139,7 +139,8 @@ def main(argv: list[str] | None = None) -> int:
     world = _world(seed=42)
     states = _traffic(world[1], 40, seed=7)
     cases = [*bench_cases("os1-128 2048x10, 40 vehicles", "ouster-os1-128", 2048, (1, 2), world, states, args.frames),
-             *bench_cases("default scenario: os1-64 1024x10, 40 vehicles", "ouster-os1-64", 1024, (2,), world,
+             # (a frame of under 131,072 rays is cast on one thread whatever sensor.threads asks)
+             *bench_cases("default scenario: os1-64 1024x10, 40 vehicles", "ouster-os1-64", 1024, (1,), world,
                           states, args.frames)]
     head = next(c for c in cases if c["case"] == HEADLINE)
     one = next(c for c in cases if c["case"] == HEADLINE_1_THREAD)
