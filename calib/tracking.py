@@ -28,23 +28,26 @@ _CROSS_SPEED_VAR = 2.0**2  # (m/s)², sideways speed prior of a new track once t
 
 
 _I3 = np.eye(3)
-_I6 = np.eye(6)
 
 
+@njit(cache=True, nogil=True)
 def cv_F(dt: float) -> np.ndarray:
     """(6, 6) constant-velocity transition for state [p (3), v (3)], dt seconds."""
-    F = _I6.copy()
-    F[0, 3] = F[1, 4] = F[2, 5] = dt
+    F = np.eye(6)
+    for i in range(3):
+        F[i, i + 3] = dt
     return F
 
 
+@njit(cache=True, nogil=True)
 def cv_Q(dt: float, accel_var: float) -> np.ndarray:
     """(6, 6) process noise of continuous white acceleration (variance accel_var, (m/s²)²) over dt;
     composes exactly over split intervals, so missed frames need no special case."""
-    Q = np.empty((6, 6))
-    Q[:3, :3] = (accel_var * dt**3 / 3) * _I3
-    Q[:3, 3:] = Q[3:, :3] = (accel_var * dt**2 / 2) * _I3
-    Q[3:, 3:] = (accel_var * dt) * _I3
+    Q = np.zeros((6, 6))
+    for i in range(3):
+        Q[i, i] = accel_var * dt**3 / 3
+        Q[i, i + 3] = Q[i + 3, i] = accel_var * dt**2 / 2
+        Q[i + 3, i + 3] = accel_var * dt
     return Q
 
 
@@ -125,25 +128,12 @@ def kf_smooth(zs: np.ndarray, dts: np.ndarray, P0: np.ndarray, R: np.ndarray, ac
     for k in range(1, n):
         xs[k], Ps[k] = kf_step(xs[k - 1], Ps[k - 1], dts[k - 1], accel_var, zs[k], R)
     for k in range(n - 2, -1, -1):  # rts_smoother: P_pred = F P Fᵀ + Q, K = P Fᵀ P_pred⁻¹, x += K (x' − F x)
-        F = np.eye(6)
-        for i in range(3):
-            F[i, i + 3] = dts[k]
-        P_pred = F @ Ps[k] @ F.T + cv_Q_nb(dts[k], accel_var)
+        F = cv_F(dts[k])
+        P_pred = F @ Ps[k] @ F.T + cv_Q(dts[k], accel_var)
         K = Ps[k] @ F.T @ np.linalg.inv(P_pred)
         xs[k] = xs[k] + K @ (xs[k + 1] - F @ xs[k])
         Ps[k] = Ps[k] + K @ (Ps[k + 1] - P_pred) @ K.T
     return xs
-
-
-@njit(cache=True, nogil=True)
-def cv_Q_nb(dt: float, accel_var: float) -> np.ndarray:
-    """cv_Q for compiled code."""
-    Q = np.zeros((6, 6))
-    for i in range(3):
-        Q[i, i] = accel_var * dt**3 / 3
-        Q[i, i + 3] = Q[i + 3, i] = accel_var * dt**2 / 2
-        Q[i + 3, i + 3] = accel_var * dt
-    return Q
 
 
 def gate_all(X: np.ndarray, P: np.ndarray, t_last: np.ndarray, Z: np.ndarray, t_det: np.ndarray,

@@ -191,7 +191,7 @@ def run_shared(targets: Sequence[tuple[Scenario, Path | None]], *, progress: boo
     previous = (signal.signal(signal.SIGINT, stop), signal.signal(signal.SIGTERM, stop)) if in_main_thread else None
     try:
         # one BLAS thread: the loop runs its own (the scan's pool, the calibrator); OpenBLAS's on top of them
-        # spin between calls and took a third of the CPU on 2 cores (bench loop: 0.70 -> 0.61 raw casts/frame)
+        # spin between calls: a third of the CPU on 2 cores (busy loop: 6.2 -> 3.9 s of CPU over 200 frames)
         with threadpool_limits(limits=1, user_api="blas"):
             return _run(targets, progress, stop, stream_url)
     finally:
