@@ -50,6 +50,7 @@ class RoadSurface:
         self._atz = np.zeros(5)
         self._zz = 0.0
         self._coef: np.ndarray | None = None
+        self._cov: np.ndarray | None = None  # (5, 5) the coefficients' covariance (0 off the kept terms)
         self._axes: np.ndarray | None = None  # (3, 3) rows s, l, h of the frozen frame, sensor frame
         self._missed = 0  # frames in a row whose candidates mostly missed the surface
 
@@ -96,26 +97,28 @@ class RoadSurface:
         self._zz += float(r[:, 2] @ r[:, 2])
         self._n += q.shape[0]
         if self._n >= self.min_points:
-            self._coef = self._solve()
+            self._coef, self._cov = self._solve()
 
-    def _solve(self) -> np.ndarray | None:
-        """The plane terms always; the twist (s·l) and bend (s²) terms only where the points show them
+    def _solve(self) -> tuple[np.ndarray | None, np.ndarray | None]:
+        """(coefficients (5,), their covariance (5, 5)), the kept ones' from the residual variance: the plane
+        terms always; the twist (s·l) and bend (s²) terms only where the points show them
         (|t| > T_ENTER): ground seen on one side of the station only (a pitched mount) would otherwise
         extrapolate range noise into the normal at the station."""
         terms = [0, 1, 2, 3] + ([4] if self._bend_separable() else [])
         while True:
             M = self._ata[np.ix_(terms, terms)]
             if np.linalg.cond(M) > 1e12:
-                return self._coef
+                return self._coef, self._cov
             c = np.linalg.solve(M, self._atz[terms])
             sse = max(self._zz - 2.0 * c @ self._atz[terms] + c @ M @ c, 0.0)
-            se = np.sqrt(np.diag(np.linalg.inv(M)) * sse / max(self._n - len(terms), 1))
-            t = np.abs(c) / np.maximum(se, 1e-300)
+            cov = np.linalg.inv(M) * sse / max(self._n - len(terms), 1)
+            t = np.abs(c) / np.maximum(np.sqrt(np.diag(cov)), 1e-300)
             weak = [(t[i], k) for i, k in enumerate(terms) if k >= 3 and t[i] < T_ENTER]
             if not weak:
-                coef = np.zeros(5)
+                coef, full = np.zeros(5), np.zeros((5, 5))
                 coef[terms] = c
-                return coef
+                full[np.ix_(terms, terms)] = cov
+                return coef, full
             terms.remove(min(weak)[1])
 
     def _bend_separable(self) -> bool:
@@ -135,13 +138,9 @@ class RoadSurface:
         slopes at p (0.0 before the surface is ready)."""
         if self._coef is None:
             return 0.0
-        terms = [k for k in range(5) if self._coef[k] != 0.0]
-        M = self._ata[np.ix_(terms, terms)]
-        c = self._coef[terms]
-        sse = max(self._zz - 2.0 * c @ self._atz[terms] + c @ M @ c, 0.0)
-        cov = np.linalg.inv(M) * sse / max(self._n - len(terms), 1)
         u, v = (self._axes[:2] @ p) / _SCALE_M
-        rows = np.array([[0.0, 1.0, 0.0, v, 2.0 * u], [0.0, 0.0, 1.0, u, 0.0]])[:, terms] / _SCALE_M  # d/ds, d/dl
+        rows = np.array([[0.0, 1.0, 0.0, v, 2.0 * u], [0.0, 0.0, 1.0, u, 0.0]]) / _SCALE_M  # d/ds, d/dl
+        cov = self._cov
         return float(np.degrees(np.sqrt(max(np.trace(rows @ cov @ rows.T), 0.0))))
 
     def normal_at(self, p: np.ndarray) -> np.ndarray | None:
