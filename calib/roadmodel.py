@@ -5,13 +5,15 @@ Bounded state: the last `max_tracks` accepted trajectories, each thinned to at m
 positions (sensor frame, on the road plane). Every fit expresses them in a frame anchored at the current
 estimate (s along X, l across it, origin the sensor's foot) and solves one least-squares problem:
 
-    l_ij = o_j + a1 s + (a2 + b2 l̄_j) s² + (c + e l̄_j) s|s| + (a3 + b3 l̄_j) s³ + a4 s⁴
+    l_ij = o_j + a1 s + (a2 + b2 l̄_j) s² + (c + e l̄_j) k + (a3 + b3 l̄_j) s³ + a4 s⁴
+           + (u + f l̄_j) max(s - s0, 0)² + (d + g l̄_j) max(s0 - s, 0)²,     k = (s - s0)|s - s0|
 
 o_j is trajectory j's own lateral offset (drivers keep their own line; profiled out by centring each
 trajectory), l̄_j its mean offset: lanes of one road are parallel curves, whose curvature changes across
-the road (1/(R - l)) while their tangents on the common normal through the station agree; s|s| is a
-curvature that changes sign at the station (a mount at an S-curve's inflection). a1 is the slope
-of every lane at s = 0, the station. Approaching and leaving halves of a track broken by the blind zone
+the road (1/(R - l)) while their tangents on the common normal through the station agree. The terms in
+s0 are curvatures that jump at s0, its place searched: k changes sign there (an S-curve's inflection),
+max(s - s0, 0)² starts there (a straight road entering a bend, straight up to s0) and max(s0 - s, 0)² ends
+there (a bend's exit). a1 is the slope of every lane at s = 0, the station. Approaching and leaving halves of a track broken by the blind zone
 under the sensor each constrain the shape, so the tangent is interpolated across that zone, not
 extrapolated from one side. Trajectories that do not follow the shared shape (a lane change, a turn, a
 different movement at a junction) have a large residual and are left out (`fit`).
@@ -39,7 +41,7 @@ class RoadFit:
     residual_m: float
     x: np.ndarray | None = None  # (3,) the anchor frame's along axis (sensor frame)
     y: np.ndarray | None = None  # (3,) its across axis
-    coef: np.ndarray | None = None  # (8,) the shape
+    coef: np.ndarray | None = None  # (12,) the shape (`_design`)
     s0: float = 0.0
     window_m: float = 50.0
 
@@ -61,9 +63,7 @@ class RoadFit:
         (along-road positions clamped to the fitted window; folded onto the tangent's sense)."""
         s = np.clip(points @ self.x, -self.window_m, self.window_m)
         lb = points @ self.y
-        a = np.abs(s - self.s0)
-        D = np.column_stack([np.ones_like(s), 2 * s, 2 * lb * s, 2 * a, 2 * lb * a, 3 * s * s, 3 * lb * s * s,
-                             4 * s**3])
+        D = _design_slope(s, lb, self.s0)
         t = self.x[None, :] + (D @ self.coef)[:, None] * self.y[None, :]
         return t / np.linalg.norm(t, axis=1, keepdims=True)
 
@@ -127,24 +127,37 @@ def _merged(tracks, groups: list[list[int]], keep: np.ndarray) -> list[tuple[np.
 
 
 def _design(s: np.ndarray, lbar: np.ndarray, s0: float = 0.0) -> np.ndarray:
-    """(n, 8) basis columns of the shape at along-road s (n,) metres for trajectories of mean offset lbar;
-    s0 : where the curvature may jump (an inflection), metres along the road."""
+    """(n, 12) basis columns of the shape at along-road s (n,) metres for trajectories of mean offset lbar;
+    s0 : where the curvature may jump (an inflection, a bend's entry or exit), metres along the road."""
     s2 = s * s
     s3 = s2 * s
     k = (s - s0) * np.abs(s - s0)
-    return np.column_stack([s, s2, lbar * s2, k, lbar * k, s3, lbar * s3, s2 * s2])
+    up = np.maximum(s - s0, 0.0) ** 2  # a curvature beyond s0 only: a straight road entering a bend
+    down = np.maximum(s0 - s, 0.0) ** 2  # before s0 only: a bend's exit onto a straight
+    return np.column_stack([s, s2, lbar * s2, k, lbar * k, s3, lbar * s3, s2 * s2, up, lbar * up, down,
+                            lbar * down])
+
+
+def _design_slope(s: np.ndarray, lbar: np.ndarray, s0: float = 0.0) -> np.ndarray:
+    """(n, 12) d/ds of each `_design` column."""
+    a = np.abs(s - s0)
+    up = 2.0 * np.maximum(s - s0, 0.0)
+    down = -2.0 * np.maximum(s0 - s, 0.0)
+    return np.column_stack([np.ones_like(s), 2 * s, 2 * lbar * s, 2 * a, 2 * lbar * a, 3 * s * s,
+                            3 * lbar * s * s, 4 * s**3, up, lbar * up, down, lbar * down])
 
 
 def _slope_row(lbar: float, s0: float) -> np.ndarray:
-    """(8,) d/ds of each basis column at s = 0 for a lane of offset lbar."""
-    return np.array([1.0, 0.0, 0.0, 2.0 * abs(s0), 2.0 * abs(s0) * lbar, 0.0, 0.0, 0.0])
+    """(12,) d/ds of each basis column at s = 0 for a lane of offset lbar."""
+    return _design_slope(np.zeros(1), np.full(1, lbar), s0)[0]
 
 
-_KINK = (3, 4)  # the columns that carry s0
-_ACROSS = (2, 4, 6)  # the columns that vary with a lane's offset
+_KINK = (3, 4, 8, 9, 10, 11)  # the columns that carry s0
+_ACROSS = (2, 4, 6, 9, 11)  # the columns that vary with a lane's offset
 # s³ and s⁴ bend both sides of the station: beside a kink they carry one side's shape across the blind
 # zone into the other
 _GLOBAL_HIGH = (5, 6, 7)
+_ACROSS_MIN_M = 0.05  # [m] what lanes' different curvatures must move positions by for an across term
 _T95 = (12.71, 4.30, 3.18, 2.78, 2.57, 2.45, 2.36, 2.31, 2.26, 2.23, 2.20, 2.18, 2.16, 2.14, 2.13, 2.12, 2.11,
         2.10, 2.09, 2.09, 2.08, 2.07, 2.07, 2.06, 2.06, 2.06, 2.05, 2.05, 2.05, 2.04, 1.96)  # t(0.975, dof)
 
@@ -342,13 +355,13 @@ class RoadModel:
 
     def _solve(self, tracks):
         """Least squares with per-trajectory offsets profiled out:
-        (coef (8,), slope at s = 0, its sigma, rms residual, s0, trajectories).
+        (coef (12,), slope at s = 0, its sigma, rms residual, s0, trajectories).
 
         The slope is always fitted; the shape terms enter one at a time, the most significant first, while
         one is significant (|t| > t_enter, cluster-robust): a straight road keeps the line's variance, and
         data seen on one side of the station only cannot support a shape that would swing the tangent.
-        With a curvature jump among them, its place s0 is searched (it lies in the blind zone as often as
-        not: the headings on both sides fix it)."""
+        The first curvature jump to enter is put in its place s0 at once (it lies in the blind zone as often
+        as not: the headings on both sides fix it), and terms that are no longer significant then leave."""
         if len(tracks) < 3:
             return None
         lbars = np.array([l.mean() for _, l in tracks])
@@ -367,56 +380,104 @@ class RoadModel:
 
         Phi = centred(0.0)
         scale = np.maximum(np.abs(Phi).max(axis=0), 1e-12)  # columns span s .. s⁴: scale for conditioning
+        A = Phi / scale
         cols = [0]
-        best = self._ls(Phi / scale, L, owner, n, cols)
+        best = self._ls(A, L, owner, n, cols)
         if best is None:
             return None
+        lbar_mid = float(np.median(lbars))
+
+        def place(cols):
+            """Where the curvature jumps (coarse grid, then finer): (s0, its fit, the tangent's spread over
+            the places the data cannot tell from the best)."""
+            def sse(v):
+                r = self._ls(centred(v) / scale, L, owner, n, cols)
+                return (np.inf, None) if r is None else (float(r[2] @ r[2]), r)
+
+            def slope_of(res, v: float) -> float:
+                return float((_slope_row(lbar_mid, v)[cols] / scale[cols]) @ res[0])
+
+            grid = np.arange(-0.8 * self.window_m, 0.8 * self.window_m + 1e-9, 2.0)
+            fits = [sse(v) for v in grid]
+            vals = np.array([f[0] for f in fits])
+            v0 = float(grid[int(np.argmin(vals))])
+            fine = np.arange(v0 - 2.0, v0 + 2.0 + 1e-9, 0.25)
+            v0 = float(fine[int(np.argmin([sse(v)[0] for v in fine]))])
+            sse_min, res = sse(v0)
+            if res is None:
+                return None
+            # the jump's place is often poorly fixed, and the tangent moves with it: SSE within four
+            # per-trajectory variances (positions along one trajectory are not independent)
+            alike = [i for i, f in enumerate(fits) if f[1] is not None and vals[i] <= sse_min * (1.0 + 4.0 / n)]
+            slopes = [slope_of(fits[i][1], float(grid[i])) for i in alike] + [slope_of(res, v0)]
+            return v0, res, 0.5 * float(np.ptp(slopes))
+
         # a shape term per two trajectories beyond the first two, and terms that vary across the road only
         # over several lanes' worth of trajectories: a few tracks must not carry a shape that swings the
         # tangent
         max_cols = 1 + max(0, (n - 2) // 2)
         across = n >= 8 and np.ptp(lbars) >= 2.5
+        s0, s0_spread, placed = 0.0, 0.0, True
+
+        def across_ok(c: int) -> bool:
+            # beside its own term, and only where lanes' curvatures can differ measurably: parallel lanes
+            # Δl apart differ by κ² Δl, which moves positions by κ² Δl w² / 2 over the window w
+            if not (across and c - 1 in cols):
+                return False
+            b = abs(best[0][cols.index(c - 1)] / scale[c - 1])
+            kappa = 6.0 * b * self.window_m if c - 1 == 5 else 2.0 * b
+            return 0.5 * kappa**2 * np.ptp(lbars) * self.window_m**2 >= _ACROSS_MIN_M
         while len(cols) < min(Phi.shape[1], max_cols):
             trials = []
             for c in range(Phi.shape[1]):
                 # a term across the road only beside its own (a lane's curvature is the road's, changed
                 # by its offset: lbar s² alone would make the curvature proportional to the offset)
-                if c not in cols and (c not in _ACROSS or (across and c - 1 in cols)) and not (
+                if c not in cols and (c not in _ACROSS or across_ok(c)) and not (
                         c in _GLOBAL_HIGH and any(k in cols for k in _KINK)):
-                    res = self._ls(Phi / scale, L, owner, n, cols + [c])
+                    res = self._ls(A, L, owner, n, cols + [c])
                     if res is not None:
                         coef, cov, _ = res
-                        trials.append((abs(coef[-1]) / np.sqrt(max(cov[-1, -1], 1e-300)), c, res))
+                        t = abs(coef[-1]) / np.sqrt(max(cov[-1, -1], 1e-300))
+                        if t >= self.t_enter:
+                            trials.append((t, c, res))
             if not trials:
                 break
-            t, c, res = max(trials, key=lambda e: e[0])
-            if t < self.t_enter:
-                break
+            _, c, res = max(trials, key=lambda e: e[0])  # the most significant
             cols, best = cols + [c], res
-        lbar_mid = float(np.median(lbars))
-
-        def slope_of(res, v: float) -> float:
-            return float((_slope_row(lbar_mid, v)[cols] / scale[cols]) @ res[0])
-
-        s0 = 0.0
-        s0_spread = 0.0
-        if any(c in cols for c in _KINK):  # where does the curvature jump? coarse grid, then finer
-            def sse(v):
-                r = self._ls(centred(v) / scale, L, owner, n, cols)
-                return (np.inf, None) if r is None else (float(r[2] @ r[2]), r)
-            grid = np.arange(-0.8 * self.window_m, 0.8 * self.window_m + 1e-9, 2.0)
-            fits = [sse(v) for v in grid]
-            vals = np.array([f[0] for f in fits])
-            s0 = float(grid[int(np.argmin(vals))])
-            fine = np.arange(s0 - 2.0, s0 + 2.0 + 1e-9, 0.25)
-            s0 = float(fine[int(np.argmin([sse(v)[0] for v in fine]))])
-            sse_min, best = sse(s0)
-            # the jump's place is often poorly fixed, and the tangent moves with it: the spread of the
-            # tangent over the places the data cannot tell from the best (SSE within four per-trajectory
-            # variances: positions along one trajectory are not independent)
-            alike = [i for i, f in enumerate(fits) if f[1] is not None and vals[i] <= sse_min * (1.0 + 4.0 / n)]
-            slopes = [slope_of(fits[i][1], float(grid[i])) for i in alike] + [slope_of(best, s0)]
-            s0_spread = 0.5 * float(np.ptp(slopes))
+            placed = False
+            if c in _KINK and not any(k in cols[:-1] for k in _KINK):
+                # the first jump: put it in its place before judging further terms (a jump misplaced by
+                # a few metres leaves a misfit that a curvature on the other side would take up)
+                found = place(cols)
+                if found is not None:
+                    s0, best, s0_spread = found
+                    A, placed = centred(s0) / scale, True
+        if not placed and any(c in cols for c in _KINK):
+            found = place(cols)
+            if found is not None:
+                s0, best, s0_spread = found
+        # a term that entered while the jump was misplaced may not be needed once it is in place (a
+        # curvature on both sides where the road is straight on one): the least significant goes while it
+        # is below t_enter, and the jump is placed again
+        while len(cols) > 2:
+            coef, cov, _ = best
+            t = np.abs(coef) / np.sqrt(np.maximum(np.diag(cov), 1e-300))
+            k = 1 + int(np.argmin(t[1:]))
+            base_of_across = cols[k] + 1 in cols and cols[k] + 1 in _ACROSS and cols[k] not in _ACROSS
+            if t[k] >= self.t_enter or base_of_across:
+                break
+            trial = cols[:k] + cols[k + 1:]
+            if any(c in trial for c in _KINK):
+                found = place(trial)
+                if found is None:
+                    break
+                s0, best, s0_spread = found
+            else:
+                res = self._ls(centred(0.0) / scale, L, owner, n, trial)
+                if res is None:
+                    break
+                s0, best, s0_spread = 0.0, res, 0.0
+            cols = trial
         coef_s, cov, r = best
         coef = np.zeros(Phi.shape[1])
         coef[cols] = coef_s / scale[cols]

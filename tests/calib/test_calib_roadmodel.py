@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from calib.roadmodel import RoadFit, RoadModel, _join_across_station
+from calib.roadmodel import _ACROSS, RoadFit, RoadModel, _join_across_station
 from calib.roadsurface import RoadSurface
 
 UP = np.array([0.0, 0.0, 1.0])
@@ -58,7 +58,9 @@ def test_arc_tangent_at_the_station_from_tracks_broken_by_the_blind_zone(radius_
     err = np.degrees(np.arccos(np.clip(fit.tangent @ truth, -1, 1)))
     assert err < 0.01
     assert fit.rejected == 0 and fit.tracks == 30  # each vehicle's halves joined across the blind zone
-    assert 0.0 < np.degrees(fit.slope_sigma_rad) < 0.01
+    # the fit's own sigma: 0.0102 deg on the 150 m arc, whose quartic (x⁴/8R³, 0.23 m 50 m out) a curvature
+    # jump 22 m out takes up when a one-sided curvature enters first (s⁴ does not enter beside a jump)
+    assert 0.0 < np.degrees(fit.slope_sigma_rad) < 0.015
 
 
 def test_s_curve_inflection_off_the_station_is_found_in_the_blind_zone():
@@ -74,6 +76,25 @@ def test_s_curve_inflection_off_the_station_is_found_in_the_blind_zone():
     truth_heading = 0.0  # heading(0) = 0 by construction
     err = abs(np.degrees(np.arctan2(fit.tangent[1], fit.tangent[0])) - truth_heading)
     assert err < 0.15  # well within the 0.69 deg a jump fixed at the station would miss by
+
+
+@pytest.mark.parametrize("exit_", [False, True])
+def test_a_bend_entry_or_exit_in_the_blind_zone_keeps_the_straight_side_straight(exit_):
+    # straight until s0 = 4 m past the station, then 1/400 m (an entry), or the mirror image (an exit), with
+    # nothing seen within 18 m of the station (a 6 m mount). With a curvature free on each side the
+    # straight side bent to suit the arc and the jump's place (0.10 and 0.055 deg off on these data): a
+    # curvature that starts at s0 keeps the straight side straight, and the heading at the station (0 by
+    # construction) is the straight's. Bound: 16 drives wandering 2 cm give 0.005-0.016 deg over seeds.
+    rng = np.random.default_rng(8)
+    model = RoadModel()
+    s0, R = 4.0, 400.0
+    heading = (lambda s: np.minimum(s + s0, 0.0) / R) if exit_ else (lambda s: np.maximum(s - s0, 0.0) / R)
+    _fill(model, heading, rng, n=16, blind_m=18.0)
+    fit = model.fit(_rotz(1.0) @ X, UP)
+    err = abs(np.degrees(np.arctan2(fit.tangent[1], fit.tangent[0])))
+    assert err < 0.03
+    assert model.columns == [0, 10 if exit_ else 8]  # the slope and the one-sided curvature only
+    assert fit.s0 == pytest.approx(-s0 if exit_ else s0, abs=1.5)
 
 
 def test_a_lane_change_is_left_out_of_the_shape():
@@ -137,7 +158,7 @@ def test_road_surface_normal_at_the_reference_lane_of_a_twisted_crest_beside_a_v
     z = height(xy[:, 0], xy[:, 1]) - np.where((xy[:, 1] < 2.0) | (xy[:, 1] > 13.0), 0.08, 0.0)
     pts = np.column_stack([xy, z + rng.normal(0, 0.01, xy.shape[0])])
     surface = RoadSurface(seed=0)
-    straight = RoadFit(X, 0.0, 3, 0, 0.0, X, np.array([0.0, 1.0, 0.0]), np.zeros(8), 0.0, 50.0)
+    straight = RoadFit(X, 0.0, 3, 0, 0.0, X, np.array([0.0, 1.0, 0.0]), np.zeros(12), 0.0, 50.0)
     for chunk in np.array_split(pts, 8):
         surface.add(chunk, straight, UP, 6.0 - 4.0 * cross, (2.5, 12.5), 30.0)
     n_true = np.array([-(twist * 4.0), -cross, 1.0])  # gradient at x = 0, y = 4
@@ -163,6 +184,6 @@ def test_a_term_across_the_road_enters_only_beside_its_own():
         for half in (s < -14.0, s > 14.0):
             model.add(p[half], k * 3.0 + s[half] / SPEED_MPS)
     model.fit(X, UP)
-    for across in (2, 4, 6):
+    for across in _ACROSS:
         assert across not in model.columns or across - 1 in model.columns, model.columns
     assert 1 in model.columns  # the road bends
