@@ -244,7 +244,9 @@ class Centreline:
         scaled or a fifth of the trajectories is left out (RoadModel.tangent_spread_deg: the blind zone on a
         bend's entry or exit, few or influential vehicles), and its disagreement with the per-vehicle
         direction statistics (an independent estimate of the same direction: a model locked onto the wrong
-        shape disagrees with the vehicles' own lines); before a road model, the statistics' standard error.
+        shape disagrees with the vehicles' own lines; where that disagreement is more than three times what
+        both their errors explain, the bound is all of it plus two of the statistics' standard errors);
+        before a road model, the statistics' standard error.
         Z: the surface's standard error at the reference lane; where the RANSAC plane lies within three
         standard errors of the surface either could be the road's, so their difference counts too. A plane
         alone pins its normal no better than its inlier band over the distance it is fitted to."""
@@ -256,8 +258,13 @@ class Centreline:
             x_dirs = self._dirs.mean()
             t = self._fit.tangent
             disagree_deg = 0.0 if x_dirs is None else angle_deg(x_dirs, t if x_dirs @ t >= 0 else -t)
-            yaw_deg = float(np.sqrt(self._fit.sigma_deg() ** 2 + self._spread[0] ** 2 + self._spread[1] ** 2
-                                    + disagree_deg ** 2))
+            own_deg = float(np.sqrt(self._fit.sigma_deg() ** 2 + self._spread[0] ** 2 + self._spread[1] ** 2))
+            yaw_deg = float(np.hypot(own_deg, disagree_deg))
+            dirs_se_deg = self._dirs.spread_deg()
+            if disagree_deg > 3.0 * np.hypot(own_deg, dirs_se_deg):
+                # far beyond what either's own error explains: one of them is grossly wrong (a model locked
+                # onto the wrong shape), and the model may be off by the whole disagreement and more
+                yaw_deg = max(yaw_deg, disagree_deg + 2.0 * dirs_se_deg)
         if on_surface:
             stat_deg = self._surface.normal_sigma_deg(self._lane_m * self._fit.y)
             plane_deg = angle_deg(normal, g) if g is not None else 0.0

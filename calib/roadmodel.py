@@ -166,8 +166,11 @@ class RoadModel:
     """Accepted trajectories (bounded) and the joint fit of their shape."""
 
     def __init__(self, max_tracks: int = 120, points_per_track: int = 32, window_m: float = 50.0,
-                 reject_m: float = 0.12, t_enter: float = 4.0, min_gen_tracks: int = 10) -> None:
+                 reject_m: float = 0.12, t_enter: float = 4.0, min_gen_tracks: int = 10,
+                 trim_sigmas: float = 6.0, trim_floor_m: float = 0.03) -> None:
         self.t_enter = t_enter
+        self.trim_sigmas = trim_sigmas  # the final fit leaves out positions this far off the shape (`_trimmed`)
+        self.trim_floor_m = trim_floor_m
         self.min_gen_tracks = min_gen_tracks
         self.max_tracks = max_tracks
         self.points_per_track = points_per_track
@@ -339,13 +342,30 @@ class RoadModel:
             if np.count_nonzero(new) < 3 or np.array_equal(new, keep):
                 break
             keep = new
-        res = self._solve(_merged(sel, groups, keep))
+        res = self._solve(self._trimmed(_merged(sel, groups, keep), coef, s0))
         if res is None:
             return None
         coef, slope, sigma, resid, s0, used = res
         t = x + slope * y
         t /= np.linalg.norm(t)
         return RoadFit(t, sigma, used, int(np.count_nonzero(~keep)), resid, x, y, coef, s0, self.window_m)
+
+    def _trimmed(self, tracks, coef: np.ndarray, s0: float):
+        """tracks [(s, l)] without the positions off the shape by more than trim_sigmas robust sigmas (at least
+        trim_floor_m): a truck's near side is its narrower cab's until its box's side is sampled, 5-9 cm off
+        over the first metres of a far approach, and a few such ends tilt a straight's direction. A track
+        keeps all its positions where fewer than 4 would remain."""
+        res = []
+        for s, l in tracks:
+            r = l - _design(s, np.full_like(s, l.mean()), s0) @ coef
+            res.append(r - np.median(r))
+        sigma = 1.4826 * float(np.median(np.abs(np.concatenate(res))))
+        limit = max(self.trim_sigmas * sigma, self.trim_floor_m)
+        out = []
+        for (s, l), r in zip(tracks, res):
+            m = np.abs(r) <= limit
+            out.append((s[m], l[m]) if np.count_nonzero(m) >= 4 else (s, l))
+        return out
 
     @staticmethod
     def _track_rms(s: np.ndarray, l: np.ndarray, coef: np.ndarray, s0: float) -> float:

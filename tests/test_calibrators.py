@@ -14,10 +14,10 @@ from tools.cli import catalogue_dir
 
 TOL_DEG = 0.004
 FAMILIES = {  # name: (catalogue scenario, overrides, {calibrator: (final err_deg, final yaw error deg)})
-    "arc": ("arc", {"duration_s": 40.0}, {"wen2023": (0.24118, -0.24118), "centreline": (0.03366, -0.03363)}),
+    "arc": ("arc", {"duration_s": 40.0}, {"wen2023": (0.24118, -0.24118), "centreline": (0.02959, -0.02956)}),
     "arc_inside": ("arc", {"duration_s": 40.0, "mount.offset_m": -13.0},
-                   {"wen2023": (0.77585, 0.77585), "centreline": (0.02717, -0.02707)}),
-    "s_curve": ("s_curve", {"duration_s": 40.0}, {"wen2023": (16.05903, 16.05903), "centreline": (0.29182, -0.29179)}),
+                   {"wen2023": (0.77585, 0.77585), "centreline": (0.03333, -0.03323)}),
+    "s_curve": ("s_curve", {"duration_s": 40.0}, {"wen2023": (16.05903, 16.05903), "centreline": (0.2817, -0.28168)}),
     "two_way": ("two_way", {"duration_s": 30.0}, {"wen2023": (0.06769, 0.06769), "centreline": (0.03186, 0.00202)}),
     # an 8 % crest on a 100 m vertical curve centred on the station (the vertical plan's worst cell for a
     # plane through the window's ground: a parabola's mean slope is not its slope at the station)
@@ -30,7 +30,7 @@ FAMILIES = {  # name: (catalogue scenario, overrides, {calibrator: (final err_de
                        {"wen2023": (3.81614, -1.78658), "centreline": (0.07303, -0.07109)}),
     # a T junction whose first fitted vehicles are crossing traffic: the bootstrap must end on the road the
     # sensor stands beside, not the crossing one 90 deg away
-    "tee": ("tee", {}, {"wen2023": (33.5827, 33.5827), "centreline": (0.02145, 0.01613)}),
+    "tee": ("tee", {}, {"wen2023": (33.5827, 33.5827), "centreline": (0.02567, 0.01272)}),
     "yaw40": ("straight", {"duration_s": 30.0, "mount.yaw_deg": 40.0, "mount.pitch_deg": 10.0, "mount.roll_deg": -6.0},
               {"wen2023": (0.20535, 0.03636), "centreline": (0.00364, 0.00051)}),
 }

@@ -97,6 +97,31 @@ def test_a_bend_entry_or_exit_in_the_blind_zone_keeps_the_straight_side_straight
     assert fit.s0 == pytest.approx(-s0 if exit_ else s0, abs=1.5)
 
 
+def test_positions_off_the_shape_at_a_far_approach_are_trimmed():
+    # every third drive a truck: its near side is its cab's, 8 cm narrower, over the first 6 m of its far
+    # approach inside the window (until its box's side is sampled); the rest of every drive is exact to its
+    # 5 mm wander (the tracked near side's, measured on the simulator's trucks)
+    def fill(model):
+        rng = np.random.default_rng(11)
+        s = np.arange(-60.0, 60.0, 2.0)
+        for k in range(18):
+            p = _lane(lambda u: np.zeros_like(u), (5.0, 8.5)[k % 2], s, rng, wander_m=0.005)
+            if k % 3 == 0:
+                p[(s >= -50.0) & (s < -44.0), 1] += 0.08
+            t = k * 3.0 + s / SPEED_MPS
+            for half in (s < -14.0, s > 14.0):
+                model.add(p[half], t[half])
+
+    def err_deg(model):
+        fill(model)
+        fit = model.fit(X, UP)
+        return abs(np.degrees(np.arctan2(fit.tangent[1], fit.tangent[0])))
+
+    kept = err_deg(RoadModel(trim_sigmas=np.inf, trim_floor_m=np.inf))
+    assert kept > 0.002  # the cabs' ends tilt the straight (measured 0.0033-0.0037 deg over seeds)
+    assert err_deg(RoadModel()) < 0.001  # (0.0001-0.0002)
+
+
 def test_a_lane_change_is_left_out_of_the_shape():
     rng = np.random.default_rng(3)
     model = RoadModel()
