@@ -29,6 +29,7 @@ from calib.roadsurface import RoadSurface
 MOUNT_CHANGE = "mount change detected"
 SPREAD_GROWTH = 0.25  # the tangent spread is measured again when the fit's trajectories grew by this fraction
 SPREAD_EVERY_S = 10.0  # [s] or this long after it was last measured
+FIT_GROWTH = 0.05  # the road model is refitted once this fraction of its trajectories (at least one) is new
 MOVEMENT_DEG = 10.0  # [deg] straight drives this close in direction are one movement (bootstrap)
 SURFACE_WINDOW_M = 30.0  # [m] along the road: the surface is a local model of the station's neighbourhood
 
@@ -54,6 +55,7 @@ class Centreline:
         self._band: tuple[float, float] | None = None  # the road surface's lateral band (RoadModel.surface_band)
         self._spread = (0.0, 0.0)  # the road model's tangent spread (RoadModel.tangent_spread_deg), degrees
         self._spread_at = (-np.inf, 0)  # (scan stamp s, fitted trajectories) when it was measured
+        self._unfitted = 0  # trajectories the road model took since its last fit
         self._fitted = 0
         self._surface = RoadSurface(seed=p.seed)
         self._gen_stamps: list[float] = []  # when the road model reached generation 1, 2 (see _track_gen)
@@ -80,6 +82,7 @@ class Centreline:
         self._band = None
         self._spread = (0.0, 0.0)
         self._spread_at = (-np.inf, 0)
+        self._unfitted = 0
         self._fitted = 0
         self._surface.reset()
         self._gen_stamps = []
@@ -126,11 +129,14 @@ class Centreline:
         if fr.ground_jumped:
             events.append(MOUNT_CHANGE)
             self._restart()
-        added = False
         for trk in fr.finished:
-            added |= self._finish_vehicle(trk, events)
+            self._unfitted += self._finish_vehicle(trk, events)
         ground = self._front.ground
-        if added and ground.normal is not None and len(self._road.tracks) >= self.params.min_vehicles:
+        # refitted on every new trajectory while there are few, on every FIT_GROWTH of them in dense traffic
+        # (a fit of a hundred trajectories costs tens of milliseconds, and one more moves it little)
+        due = self._unfitted >= max(1.0, FIT_GROWTH * len(self._road.tracks))
+        if due and ground.normal is not None and len(self._road.tracks) >= self.params.min_vehicles:
+            self._unfitted = 0
             x0 = self._front.in_plane(self._x())
             self._fit = self._road.fit(x0, ground.normal) or self._fit
             # (only a new fit or a new trajectory moves them: not recomputed per frame)

@@ -75,21 +75,29 @@ def _join_across_station(tracks: list[tuple[np.ndarray, np.ndarray, np.ndarray]]
     time (within time_tol_s), at its speed (within speed_tol_mps) and on its line (within lateral_tol_m:
     across the gap the lateral position moves by the mean of the two end slopes times the gap, exact for a
     constant curvature); only pairs without a rival candidate."""
-    ends = [_end_motion(s, l, t) for s, l, t in tracks]
-    cand = []
-    for i, (s, l, t) in enumerate(tracks):
-        v, _, slope_out = ends[i]
-        if abs(v) < 1.0 or np.sign(s[-1]) == np.sign(v):
-            continue  # not heading into the station from its own side
-        for j, (sj, lj, tj) in enumerate(tracks):
-            vj, slope_in, _ = ends[j]
-            if j == i or np.sign(vj) != np.sign(v) or np.sign(sj[0]) != np.sign(v) or tj[0] <= t[-1]:
-                continue
-            gap_m = sj[0] - s[-1]
-            late = (tj[0] - t[-1]) - gap_m / (0.5 * (v + vj))
-            lateral = lj[0] - l[-1] - 0.5 * (slope_out + slope_in) * gap_m
-            if abs(late) <= time_tol_s and abs(lateral) <= lateral_tol_m and abs(vj - v) <= speed_tol_mps:
-                cand.append((abs(late), i, j))
+    ends = np.array([_end_motion(s, l, t) for s, l, t in tracks]).reshape(-1, 3)
+    v, slope_in, slope_out = ends.T
+    s_first = np.array([s[0] for s, _, _ in tracks])
+    s_last = np.array([s[-1] for s, _, _ in tracks])
+    l_first = np.array([l[0] for _, l, _ in tracks])
+    l_last = np.array([l[-1] for _, l, _ in tracks])
+    t_first = np.array([t[0] for _, _, t in tracks])
+    t_last = np.array([t[-1] for _, _, t in tracks])
+    # all pairs at once: i ends heading into the station from its own side, j starts beyond it later, the
+    # same way (rows i, columns j)
+    sv = np.sign(v)
+    into = (np.abs(v) >= 1.0) & (np.sign(s_last) != sv)
+    ok = into[:, None] & (sv[None, :] == sv[:, None]) & (np.sign(s_first)[None, :] == sv[:, None]) & (
+        t_first[None, :] > t_last[:, None])
+    np.fill_diagonal(ok, False)
+    gap_m = s_first[None, :] - s_last[:, None]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        late = (t_first[None, :] - t_last[:, None]) - gap_m / (0.5 * (v[:, None] + v[None, :]))
+    lateral = l_first[None, :] - l_last[:, None] - 0.5 * (slope_out[:, None] + slope_in[None, :]) * gap_m
+    ok &= (np.abs(late) <= time_tol_s) & (np.abs(lateral) <= lateral_tol_m) & (
+        np.abs(v[None, :] - v[:, None]) <= speed_tol_mps)
+    ii, jj = np.nonzero(ok)
+    cand = [(float(abs(late[i, j])), int(i), int(j)) for i, j in zip(ii, jj)]
     # only unambiguous matches: a wrong partner (another vehicle, whose near side is another width off its
     # lane) would bias the shape more than a missing one costs
     rivals_i = Counter(i for _, i, _ in cand)
@@ -126,16 +134,40 @@ def _merged(tracks, groups: list[list[int]], keep: np.ndarray) -> list[tuple[np.
     return [_merge(tracks, g) for g, k in zip(groups, keep) if k]
 
 
+def _residuals(tracks: list[tuple[np.ndarray, np.ndarray]], coef: np.ndarray, s0: float) -> np.ndarray:
+    """Lateral residuals of all tracks [(s, l)] from the shape, concatenated (each track's mean offset as
+    its l̄, its own offset not removed)."""
+    S = np.concatenate([s for s, _ in tracks])
+    Lb = np.concatenate([np.full(s.size, l.mean()) for s, l in tracks])
+    return np.concatenate([l for _, l in tracks]) - _design(S, Lb, s0) @ coef
+
+
+def _group_rms(tracks: list[tuple[np.ndarray, np.ndarray]], coef: np.ndarray, s0: float) -> np.ndarray:
+    """(k,) RMS residual of each track [(s, l)] from the shape, its own offset removed."""
+    sizes = np.array([s.size for s, _ in tracks])
+    owner = np.repeat(np.arange(sizes.size), sizes)
+    r = _residuals(tracks, coef, s0)
+    r -= (np.bincount(owner, r) / sizes)[owner]
+    return np.sqrt(np.bincount(owner, r * r) / sizes)
+
+
 def _design(s: np.ndarray, lbar: np.ndarray, s0: float = 0.0) -> np.ndarray:
     """(n, 12) basis columns of the shape at along-road s (n,) metres for trajectories of mean offset lbar;
     s0 : where the curvature may jump (an inflection, a bend's entry or exit), metres along the road."""
     s2 = s * s
     s3 = s2 * s
+    D = np.empty((s.size, 12))
+    D[:, 0], D[:, 1], D[:, 2], D[:, 5], D[:, 6], D[:, 7] = s, s2, lbar * s2, s3, lbar * s3, s2 * s2
+    D[:, _KINK] = _jump_design(s, lbar, s0)
+    return D
+
+
+def _jump_design(s: np.ndarray, lbar: np.ndarray, s0: float) -> np.ndarray:
+    """(n, 6) the `_design` columns that carry s0 (`_KINK`, in its order)."""
     k = (s - s0) * np.abs(s - s0)
     up = np.maximum(s - s0, 0.0) ** 2  # a curvature beyond s0 only: a straight road entering a bend
     down = np.maximum(s0 - s, 0.0) ** 2  # before s0 only: a bend's exit onto a straight
-    return np.column_stack([s, s2, lbar * s2, k, lbar * k, s3, lbar * s3, s2 * s2, up, lbar * up, down,
-                            lbar * down])
+    return np.column_stack([k, lbar * k, up, lbar * up, down, lbar * down])
 
 
 def _design_slope(s: np.ndarray, lbar: np.ndarray, s0: float = 0.0) -> np.ndarray:
@@ -148,8 +180,16 @@ def _design_slope(s: np.ndarray, lbar: np.ndarray, s0: float = 0.0) -> np.ndarra
 
 
 def _slope_row(lbar: float, s0: float) -> np.ndarray:
-    """(12,) d/ds of each basis column at s = 0 for a lane of offset lbar."""
-    return _design_slope(np.zeros(1), np.full(1, lbar), s0)[0]
+    """(12,) d/ds of each basis column at s = 0 for a lane of offset lbar (`_design_slope` at one point)."""
+    a, up, down = 2.0 * abs(s0), 2.0 * max(-s0, 0.0), -2.0 * max(s0, 0.0)
+    return np.array([1.0, 0.0, 0.0, a, a * lbar, 0.0, 0.0, 0.0, up, up * lbar, down, down * lbar])
+
+
+def _ill_conditioned(M: np.ndarray) -> bool:
+    """A normal matrix (symmetric, positive semi-definite) whose condition number exceeds 1e12: its
+    eigenvalues are its singular values."""
+    w = np.linalg.eigvalsh(M)
+    return not w[0] > 0.0 or w[-1] > 1e12 * w[0]
 
 
 _KINK = (3, 4, 8, 9, 10, 11)  # the columns that carry s0
@@ -327,7 +367,7 @@ class RoadModel:
             if res is None:
                 return None
             coef, s0 = res[0], res[4]
-            rms = np.array([self._track_rms(*_merge(sel, g), coef, s0) for g in groups])
+            rms = _group_rms([_merge(sel, g) for g in groups], coef, s0)
             # the scale from the better-fitting quarter: lane changers may be many, and must not set it
             limit = max(self.reject_m, 4.0 * float(np.percentile(rms[keep], 25)))
             new = rms <= limit
@@ -355,10 +395,8 @@ class RoadModel:
         trim_floor_m): a truck's near side is its narrower cab's until its box's side is sampled, 5-9 cm off
         over the first metres of a far approach, and a few such ends tilt a straight's direction. A track
         keeps all its positions where fewer than 4 would remain."""
-        res = []
-        for s, l in tracks:
-            r = l - _design(s, np.full_like(s, l.mean()), s0) @ coef
-            res.append(r - np.median(r))
+        res = np.split(_residuals(tracks, coef, s0), np.cumsum([s.size for s, _ in tracks])[:-1])
+        res = [r - np.median(r) for r in res]
         sigma = 1.4826 * float(np.median(np.abs(np.concatenate(res))))
         limit = max(self.trim_sigmas * sigma, self.trim_floor_m)
         out = []
@@ -366,12 +404,6 @@ class RoadModel:
             m = np.abs(r) <= limit
             out.append((s[m], l[m]) if np.count_nonzero(m) >= 4 else (s, l))
         return out
-
-    @staticmethod
-    def _track_rms(s: np.ndarray, l: np.ndarray, coef: np.ndarray, s0: float) -> float:
-        r = l - _design(s, np.full_like(s, l.mean()), s0) @ coef
-        r -= r.mean()
-        return float(np.sqrt(np.mean(r * r)))
 
     def _solve(self, tracks):
         """Least squares with per-trajectory offsets profiled out:
@@ -390,19 +422,23 @@ class RoadModel:
         Lb = lbars[owner]
         L = np.concatenate([l - l.mean() for _, l in tracks])
         counts = np.bincount(owner)
+        starts = np.concatenate([[0], np.cumsum(counts)[:-1]])  # each trajectory's first row (rows in order)
         n = len(tracks)
 
-        def centred(s0: float):
-            P = _design(S, Lb, s0)
-            means = np.zeros((n, P.shape[1]))
-            np.add.at(means, owner, P)
-            return P - (means / counts[:, None])[owner]
+        def centre(P: np.ndarray) -> np.ndarray:
+            return P - (np.add.reduceat(P, starts, axis=0) / counts[:, None])[owner]
 
-        Phi = centred(0.0)
+        Phi = centre(_design(S, Lb, 0.0))
+
+        def centred(s0: float) -> np.ndarray:
+            P = Phi.copy()
+            P[:, _KINK] = centre(_jump_design(S, Lb, s0))  # only these depend on s0
+            return P
+
         scale = np.maximum(np.abs(Phi).max(axis=0), 1e-12)  # columns span s .. s⁴: scale for conditioning
         A = Phi / scale
         cols = [0]
-        best = self._ls(A, L, owner, n, cols)
+        best = self._ls(A, L, starts, cols)
         if best is None:
             return None
         lbar_mid = float(np.median(lbars))
@@ -411,8 +447,8 @@ class RoadModel:
             """Where the curvature jumps (coarse grid, then finer): (s0, its fit, the tangent's spread over
             the places the data cannot tell from the best)."""
             def sse(v):
-                r = self._ls(centred(v) / scale, L, owner, n, cols)
-                return (np.inf, None) if r is None else (float(r[2] @ r[2]), r)
+                r = self._coef(centred(v) / scale, L, cols)
+                return (np.inf, None) if r is None else (float(r[1] @ r[1]), r)
 
             def slope_of(res, v: float) -> float:
                 return float((_slope_row(lbar_mid, v)[cols] / scale[cols]) @ res[0])
@@ -423,9 +459,10 @@ class RoadModel:
             v0 = float(grid[int(np.argmin(vals))])
             fine = np.arange(v0 - 2.0, v0 + 2.0 + 1e-9, 0.25)
             v0 = float(fine[int(np.argmin([sse(v)[0] for v in fine]))])
-            sse_min, res = sse(v0)
+            res = self._ls(centred(v0) / scale, L, starts, cols)
             if res is None:
                 return None
+            sse_min = float(res[2] @ res[2])
             # the jump's place is often poorly fixed, and the tangent moves with it: SSE within four
             # per-trajectory variances (positions along one trajectory are not independent)
             alike = [i for i, f in enumerate(fits) if f[1] is not None and vals[i] <= sse_min * (1.0 + 4.0 / n)]
@@ -454,7 +491,7 @@ class RoadModel:
                 # by its offset: lbar s² alone would make the curvature proportional to the offset)
                 if c not in cols and (c not in _ACROSS or across_ok(c)) and not (
                         c in _GLOBAL_HIGH and any(k in cols for k in _KINK)):
-                    res = self._ls(A, L, owner, n, cols + [c])
+                    res = self._ls(A, L, starts, cols + [c])
                     if res is not None:
                         coef, cov, _ = res
                         t = abs(coef[-1]) / np.sqrt(max(cov[-1, -1], 1e-300))
@@ -462,7 +499,10 @@ class RoadModel:
                             trials.append((t, c, res))
             if not trials:
                 break
-            _, c, res = max(trials, key=lambda e: e[0])  # the most significant
+            # the most significant; of terms tied with it (s² is a curvature before s0 plus one after it when
+            # s0 = 0) the first, the smooth one, not whichever rounding favours
+            t_max = max(e[0] for e in trials)
+            _, c, res = next(e for e in trials if e[0] >= t_max * (1.0 - 1e-9))
             cols, best = cols + [c], res
             placed = False
             if c in _KINK and not any(k in cols[:-1] for k in _KINK):
@@ -493,7 +533,7 @@ class RoadModel:
                     break
                 s0, best, s0_spread = found
             else:
-                res = self._ls(centred(0.0) / scale, L, owner, n, trial)
+                res = self._ls(Phi / scale, L, starts, trial)
                 if res is None:
                     break
                 s0, best, s0_spread = 0.0, res, 0.0
@@ -512,17 +552,28 @@ class RoadModel:
         return coef, slope, sigma, float(np.sqrt(np.mean(r * r))), s0, n
 
     @staticmethod
-    def _ls(A, L, owner, n, cols):
-        """(coef, cluster-robust covariance, residuals) of L on A[:, cols], or None if singular."""
+    def _coef(A, L, cols):
+        """(coef, residuals) of L on A[:, cols], or None if singular: `_ls` without the covariance."""
         B = A[:, cols]
         M = B.T @ B
-        if np.linalg.cond(M) > 1e12:
+        if _ill_conditioned(M):
+            return None
+        coef = np.linalg.solve(M, B.T @ L)
+        return coef, L - B @ coef
+
+    @staticmethod
+    def _ls(A, L, starts, cols):
+        """(coef, cluster-robust covariance, residuals) of L on A[:, cols], or None if singular; starts : each
+        trajectory's first row."""
+        B = A[:, cols]
+        n = starts.size
+        M = B.T @ B
+        if _ill_conditioned(M):
             return None
         Minv = np.linalg.inv(M)
         coef = Minv @ (B.T @ L)
         r = L - B @ coef
         # cluster-robust covariance: a driver's wander is correlated along the trajectory
-        G = np.zeros((n, len(cols)))
-        np.add.at(G, owner, B * r[:, None])
+        G = np.add.reduceat(B * r[:, None], starts, axis=0)
         cov = Minv @ (G.T @ G) @ Minv * (n / max(n - len(cols), 1))
         return coef, cov, r

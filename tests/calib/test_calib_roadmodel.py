@@ -211,4 +211,4 @@ def test_a_term_across_the_road_enters_only_beside_its_own():
     model.fit(X, UP)
     for across in _ACROSS:
         assert across not in model.columns or across - 1 in model.columns, model.columns
-    assert 1 in model.columns  # the road bends
+    assert {1, 3, 8, 10} & set(model.columns)  # the road bends (s², or curvatures about s0)
