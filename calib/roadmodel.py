@@ -13,9 +13,9 @@ trajectory), l̄_j its mean offset: lanes of one road are parallel curves, whose
 the road (1/(R - l)) while their tangents on the common normal through the station agree. The terms in
 s0 are curvatures that jump at s0, its place searched: k changes sign there (an S-curve's inflection),
 max(s - s0, 0)² starts there (a straight road entering a bend, straight up to s0) and max(s0 - s, 0)² ends
-there (a bend's exit). a1 is the slope of every lane at s = 0, the station. Approaching and leaving halves of a track broken by the blind zone
-under the sensor each constrain the shape, so the tangent is interpolated across that zone, not
-extrapolated from one side. Trajectories that do not follow the shared shape (a lane change, a turn, a
+there (a bend's exit). a1 is the slope of every lane at s = 0, the station. Approaching and leaving halves
+of a track broken by the blind zone under the sensor each constrain the shape, so the tangent is
+interpolated across that zone, not extrapolated from one side. Trajectories that do not follow the shared shape (a lane change, a turn, a
 different movement at a junction) have a large residual and are left out (`fit`).
 """
 

@@ -6,7 +6,15 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from calib.roadmodel import _ACROSS, RoadFit, RoadModel, _join_across_station
+from calib.roadmodel import (
+    _ACROSS,
+    RoadFit,
+    RoadModel,
+    _design,
+    _design_slope,
+    _join_across_station,
+    _slope_row,
+)
 from calib.roadsurface import RoadSurface
 
 UP = np.array([0.0, 0.0, 1.0])
@@ -212,3 +220,14 @@ def test_a_term_across_the_road_enters_only_beside_its_own():
     for across in _ACROSS:
         assert across not in model.columns or across - 1 in model.columns, model.columns
     assert {1, 3, 8, 10} & set(model.columns)  # the road bends (s², or curvatures about s0)
+
+
+@pytest.mark.parametrize("s0", [-7.0, 0.0, 4.5])
+def test_the_basis_slopes_are_the_basis_derivatives(s0):
+    # heading() and the tangent at the station use the analytic slopes: they must be d/ds of the columns
+    s = np.array([-30.0, -5.0, 0.0, 3.0, 12.0, 40.0])
+    lbar = np.full(s.size, 6.5)
+    h = 1e-5
+    numeric = (_design(s + h, lbar, s0) - _design(s - h, lbar, s0)) / (2 * h)
+    assert np.allclose(_design_slope(s, lbar, s0), numeric, atol=1e-4)
+    assert np.allclose(_slope_row(6.5, s0), _design_slope(np.zeros(1), np.full(1, 6.5), s0)[0])
