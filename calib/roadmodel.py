@@ -44,6 +44,7 @@ class RoadFit:
     coef: np.ndarray | None = None  # (12,) the shape (`_design`)
     s0: float = 0.0
     window_m: float = 50.0
+    columns: tuple[int, ...] = (0,)  # the basis columns the shape uses (`_design`)
 
     def sigma_deg(self, noise_floor_m: float = 0.04) -> float:
         """1-sigma of the tangent's angle, degrees: the fit's own (cluster-robust) plus what a residual
@@ -219,7 +220,6 @@ class RoadModel:
         self.tracks: deque = deque(maxlen=max_tracks)
         self.times: deque = deque(maxlen=max_tracks)
         self.gens: deque = deque(maxlen=max_tracks)
-        self._leave_out: tuple[int, int] | None = None  # (fold, folds): tracks i % folds == fold left out
 
     def reset(self) -> None:
         self.tracks.clear()
@@ -241,16 +241,16 @@ class RoadModel:
         """Kept trajectories of generation `gen` or newer."""
         return sum(1 for g in self.gens if g >= gen)
 
-    def _current(self) -> list[tuple[np.ndarray, np.ndarray]]:
+    def _current(self, leave_out: tuple[int, int] | None = None) -> list[tuple[np.ndarray, np.ndarray]]:
         """(positions, times) of the kept trajectories of the newest generation that has min_gen_tracks
-        of them (and newer); without the jackknife fold being left out (see `tangent_spread_deg`)."""
+        of them (and newer); leave_out (fold, folds): without those i % folds == fold (`tangent_spread_deg`)."""
         kept = list(zip(self.tracks, self.times))
         for g in sorted(set(self.gens), reverse=True):
             if self.count_gen(g) >= self.min_gen_tracks:
                 kept = [pt for pt, k in zip(kept, self.gens) if k >= g]
                 break
-        if self._leave_out is not None:
-            fold, folds = self._leave_out
+        if leave_out is not None:
+            fold, folds = leave_out
             kept = [pt for i, pt in enumerate(kept) if i % folds != fold]
         return kept
 
@@ -290,21 +290,23 @@ class RoadModel:
         right = float(lanes.min())
         return right + np.sign(right) * half_width_m
 
-    def _frame_coords(self, x: np.ndarray, normal: np.ndarray):
+    def _frame_coords(self, x: np.ndarray, normal: np.ndarray, leave_out: tuple[int, int] | None = None):
         """Each kept trajectory in the frame (x, n × x, n) at the sensor's foot: lists of (s, l, t) arrays."""
         y = np.cross(normal, x)
         y /= np.linalg.norm(y)
-        return [(p @ x, p @ y, t) for p, t in self._current()], y
+        return [(p @ x, p @ y, t) for p, t in self._current(leave_out)], y
 
-    def fit(self, x: np.ndarray, normal: np.ndarray, iterations: int = 3) -> RoadFit | None:
+    def fit(self, x: np.ndarray, normal: np.ndarray, iterations: int = 3, window_m: float | None = None,
+            leave_out: tuple[int, int] | None = None) -> RoadFit | None:
         """The centreline's tangent at the station, starting from the in-plane direction x (3,) unit;
         normal (3,) unit: the road plane's. Each iteration re-anchors the frame at the last tangent, until
         the tangent stays within 1e-9 rad of the frame's x (a fixed point: one more would refit the same
         coordinates; most fits get there on their second iteration). None with fewer than 3 usable
-        trajectories."""
+        trajectories. window_m : the fit's reach along the road (default the model's); leave_out : a
+        jackknife fold (`_current`)."""
         fit = None
         for _ in range(iterations):
-            new = self._fit_once(x, normal)
+            new = self._fit_once(x, normal, self.window_m if window_m is None else window_m, leave_out)
             if new is None:
                 return fit
             fit = new
@@ -328,29 +330,16 @@ class RoadModel:
             c = float(np.cross(fit.tangent, other.tangent) @ normal)
             return float(np.degrees(np.arcsin(np.clip(c, -1.0, 1.0))))
 
-        columns, window = getattr(self, "columns", None), self.window_m
-        try:
-            model = []
-            for k in windows:
-                self.window_m = window * k
-                model.append(turn_deg(self.fit(fit.tangent, normal, iterations=1)))
-            self.window_m = window
-            jack = []
-            for fold in range(folds):
-                self._leave_out = (fold, folds)
-                jack.append(turn_deg(self.fit(fit.tangent, normal, iterations=1)))
-        finally:
-            self.window_m, self._leave_out = window, None
-            if columns is not None:
-                self.columns = columns
+        model = [turn_deg(self.fit(fit.tangent, normal, 1, window_m=self.window_m * k)) for k in windows]
+        jack = [turn_deg(self.fit(fit.tangent, normal, 1, leave_out=(fold, folds))) for fold in range(folds)]
         model_deg = max((abs(t) for t in model if t is not None), default=0.0)
         j = np.array([t for t in jack if t is not None])
         jack_deg = float(np.sqrt((j.size - 1) / j.size * np.sum((j - j.mean()) ** 2))) if j.size >= 2 else 0.0
         return model_deg, jack_deg
 
-    def _fit_once(self, x: np.ndarray, normal: np.ndarray) -> RoadFit | None:
-        coords, y = self._frame_coords(x, normal)
-        w = self.window_m
+    def _fit_once(self, x: np.ndarray, normal: np.ndarray, w: float,
+                  leave_out: tuple[int, int] | None) -> RoadFit | None:
+        coords, y = self._frame_coords(x, normal, leave_out)
         sel = []
         for s, l, t in coords:
             m = np.abs(s) <= w
@@ -363,7 +352,7 @@ class RoadModel:
         groups = _join_across_station(sel)
         keep = np.ones(len(groups), bool)
         for _ in range(4):
-            res = self._solve(_merged(sel, groups, keep))
+            res = self._solve(_merged(sel, groups, keep), w)
             if res is None:
                 return None
             coef, s0 = res[0], res[4]
@@ -382,13 +371,13 @@ class RoadModel:
             if np.count_nonzero(new) < 3 or np.array_equal(new, keep):
                 break
             keep = new
-        res = self._solve(self._trimmed(_merged(sel, groups, keep), coef, s0))
+        res = self._solve(self._trimmed(_merged(sel, groups, keep), coef, s0), w)
         if res is None:
             return None
-        coef, slope, sigma, resid, s0, used = res
+        coef, slope, sigma, resid, s0, used, cols = res
         t = x + slope * y
         t /= np.linalg.norm(t)
-        return RoadFit(t, sigma, used, int(np.count_nonzero(~keep)), resid, x, y, coef, s0, self.window_m)
+        return RoadFit(t, sigma, used, int(np.count_nonzero(~keep)), resid, x, y, coef, s0, w, cols)
 
     def _trimmed(self, tracks, coef: np.ndarray, s0: float):
         """tracks [(s, l)] without the positions off the shape by more than trim_sigmas robust sigmas (at least
@@ -405,9 +394,9 @@ class RoadModel:
             out.append((s[m], l[m]) if np.count_nonzero(m) >= 4 else (s, l))
         return out
 
-    def _solve(self, tracks):
-        """Least squares with per-trajectory offsets profiled out:
-        (coef (12,), slope at s = 0, its sigma, rms residual, s0, trajectories).
+    def _solve(self, tracks, window_m: float):
+        """Least squares with per-trajectory offsets profiled out, over positions within window_m of the
+        station: (coef (12,), slope at s = 0, its sigma, rms residual, s0, trajectories, columns used).
 
         The slope is always fitted; the shape terms enter one at a time, the most significant first, while
         one is significant (|t| > t_enter, cluster-robust): a straight road keeps the line's variance, and
@@ -453,7 +442,7 @@ class RoadModel:
             def slope_of(res, v: float) -> float:
                 return float((_slope_row(lbar_mid, v)[cols] / scale[cols]) @ res[0])
 
-            grid = np.arange(-0.8 * self.window_m, 0.8 * self.window_m + 1e-9, 2.0)
+            grid = np.arange(-0.8 * window_m, 0.8 * window_m + 1e-9, 2.0)
             fits = [sse(v) for v in grid]
             vals = np.array([f[0] for f in fits])
             v0 = float(grid[int(np.argmin(vals))])
@@ -482,8 +471,8 @@ class RoadModel:
             if not (across and c - 1 in cols):
                 return False
             b = abs(best[0][cols.index(c - 1)] / scale[c - 1])
-            kappa = 6.0 * b * self.window_m if c - 1 == 5 else 2.0 * b
-            return 0.5 * kappa**2 * np.ptp(lbars) * self.window_m**2 >= _ACROSS_MIN_M
+            kappa = 6.0 * b * window_m if c - 1 == 5 else 2.0 * b
+            return 0.5 * kappa**2 * np.ptp(lbars) * window_m**2 >= _ACROSS_MIN_M
         while len(cols) < min(Phi.shape[1], max_cols):
             trials = []
             for c in range(Phi.shape[1]):
@@ -548,8 +537,7 @@ class RoadModel:
         dof = max(n - len(cols), 1)
         small = float(_T95[min(dof, len(_T95)) - 1]) / 1.96
         sigma = float(np.hypot(small * np.sqrt(max(g @ cov @ g, 0.0)), s0_spread))
-        self.columns = cols
-        return coef, slope, sigma, float(np.sqrt(np.mean(r * r))), s0, n
+        return coef, slope, sigma, float(np.sqrt(np.mean(r * r))), s0, n, tuple(cols)
 
     @staticmethod
     def _coef(A, L, cols):

@@ -101,7 +101,7 @@ def test_a_bend_entry_or_exit_in_the_blind_zone_keeps_the_straight_side_straight
     fit = model.fit(_rotz(1.0) @ X, UP)
     err = abs(np.degrees(np.arctan2(fit.tangent[1], fit.tangent[0])))
     assert err < 0.03
-    assert model.columns == [0, 10 if exit_ else 8]  # the slope and the one-sided curvature only
+    assert fit.columns == (0, 10 if exit_ else 8)  # the slope and the one-sided curvature only
     assert fit.s0 == pytest.approx(-s0 if exit_ else s0, abs=1.5)
 
 
@@ -216,10 +216,10 @@ def test_a_term_across_the_road_enters_only_beside_its_own():
         p = _lane(lambda u, off=off: u * off / (7.5 * 600.0), off, s, rng)
         for half in (s < -14.0, s > 14.0):
             model.add(p[half], k * 3.0 + s[half] / SPEED_MPS)
-    model.fit(X, UP)
+    fit = model.fit(X, UP)
     for across in _ACROSS:
-        assert across not in model.columns or across - 1 in model.columns, model.columns
-    assert {1, 3, 8, 10} & set(model.columns)  # the road bends (s², or curvatures about s0)
+        assert across not in fit.columns or across - 1 in fit.columns, fit.columns
+    assert {1, 3, 8, 10} & set(fit.columns)  # the road bends (s², or curvatures about s0)
 
 
 @pytest.mark.parametrize("s0", [-7.0, 0.0, 4.5])
