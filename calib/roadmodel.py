@@ -9,7 +9,7 @@ estimate (s along X, l across it, origin the sensor's foot) and solves one least
            + (u + f l̄_j) max(s - s0, 0)² + (d + g l̄_j) max(s0 - s, 0)²,     k = (s - s0)|s - s0|
 
 o_j is trajectory j's own lateral offset (drivers keep their own line; profiled out by centring each
-trajectory), l̄_j its mean offset: lanes of one road are parallel curves, whose curvature changes across
+trajectory), l̄_j its offset nearest the station: lanes of one road are parallel curves, whose curvature changes across
 the road (1/(R - l)) while their tangents on the common normal through the station agree. The terms in
 s0 are curvatures that jump at s0, its place searched: k changes sign there (an S-curve's inflection),
 max(s - s0, 0)² starts there (a straight road entering a bend, straight up to s0) and max(s0 - s, 0)² ends
@@ -405,7 +405,9 @@ class RoadModel:
         as not: the headings on both sides fix it), and terms that are no longer significant then leave."""
         if len(tracks) < 3:
             return None
-        lbars = np.array([l.mean() for _, l in tracks])
+        # a lane's offset where the trajectory comes nearest the station: its mean would add the bend's
+        # sagitta over the stretch seen (metres on a tight bend, of opposite sign on an S-curve's two sides)
+        lbars = np.array([l[np.argmin(np.abs(s))] for s, l in tracks])
         owner = np.concatenate([np.full(s.size, j) for j, (s, _) in enumerate(tracks)])
         S = np.concatenate([s for s, _ in tracks])
         Lb = lbars[owner]
@@ -467,11 +469,13 @@ class RoadModel:
 
         def across_ok(c: int) -> bool:
             # beside its own term, and only where lanes' curvatures can differ measurably: parallel lanes
-            # Δl apart differ by κ² Δl, which moves positions by κ² Δl w² / 2 over the window w
-            if not (across and c - 1 in cols):
+            # Δl apart differ by κ² Δl, which moves positions by κ² Δl w² / 2 over the window w. κ² has
+            # the shape of lbar s² beside a curvature that only changes sign (an S-curve's inflection) too
+            bases = [b for b in ((1, 3) if c == 2 else (c - 1,)) if b in cols]
+            if not (across and bases):
                 return False
-            b = abs(best[0][cols.index(c - 1)] / scale[c - 1])
-            kappa = 6.0 * b * window_m if c - 1 == 5 else 2.0 * b
+            b = max(abs(best[0][cols.index(k)] / scale[k]) for k in bases)
+            kappa = 6.0 * b * window_m if bases[0] == 5 else 2.0 * b
             return 0.5 * kappa**2 * np.ptp(lbars) * window_m**2 >= _ACROSS_MIN_M
         while len(cols) < min(Phi.shape[1], max_cols):
             trials = []

@@ -130,6 +130,19 @@ def test_positions_off_the_shape_at_a_far_approach_are_trimmed():
     assert err_deg(RoadModel()) < 0.001  # (0.0001-0.0002)
 
 
+def test_lanes_of_an_s_curve_keep_its_inflection_in_place():
+    # two opposite 250 m bends meeting at the station, lanes 5 and 8.5 m out drawn as parallel curves (the
+    # inner lane of each bend the tighter: both by κ² l), nothing seen within 12 m. Without lbar s² beside
+    # the jump, and with a lane's mean offset (its sagitta of opposite sign on the two sides) as its l̄,
+    # the jump moved 0.75 m to take up the lanes' curvatures and the tangent ended 0.12 deg off
+    rng = np.random.default_rng(2)
+    model = RoadModel()
+    _fill(model, lambda s: (np.minimum(s, 0.0) - np.maximum(s, 0.0)) / 250.0, rng, blind_m=12.0)
+    fit = model.fit(_rotz(1.0) @ X, UP)
+    assert abs(fit.s0) <= 0.5
+    assert abs(np.degrees(np.arctan2(fit.tangent[1], fit.tangent[0]))) < 0.06  # heading(0) = 0 (0.04)
+
+
 def test_a_lane_change_is_left_out_of_the_shape():
     rng = np.random.default_rng(3)
     model = RoadModel()
