@@ -9,8 +9,9 @@ estimate (s along X, l across it, origin the sensor's foot) and solves one least
            + (u + f l̄_j) max(s - s0, 0)² + (d + g l̄_j) max(s0 - s, 0)²,     k = (s - s0)|s - s0|
 
 o_j is trajectory j's own lateral offset (drivers keep their own line; profiled out by centring each
-trajectory), l̄_j its offset nearest the station: lanes of one road are parallel curves, whose curvature changes across
-the road (1/(R - l)) while their tangents on the common normal through the station agree. The terms in
+trajectory), l̄_j its offset nearest the station (`_lane_offset`): lanes of one road are parallel curves,
+whose curvature changes across the road (1/(R - l)) while their tangents on the common normal through the
+station agree. The terms in
 s0 are curvatures that jump at s0, its place searched: k changes sign there (an S-curve's inflection),
 max(s - s0, 0)² starts there (a straight road entering a bend, straight up to s0) and max(s0 - s, 0)² ends
 there (a bend's exit). a1 is the slope of every lane at s = 0, the station. Approaching and leaving halves
@@ -135,11 +136,17 @@ def _merged(tracks, groups: list[list[int]], keep: np.ndarray) -> list[tuple[np.
     return [_merge(tracks, g) for g, k in zip(groups, keep) if k]
 
 
+def _lane_offset(s: np.ndarray, l: np.ndarray) -> float:
+    """A trajectory's l̄: its lateral offset where it comes nearest the station. Its mean would add the
+    bend's sagitta over the stretch seen (metres on a tight bend, of opposite sign on an S-curve's sides)."""
+    return float(l[np.argmin(np.abs(s))])
+
+
 def _residuals(tracks: list[tuple[np.ndarray, np.ndarray]], coef: np.ndarray, s0: float) -> np.ndarray:
-    """Lateral residuals of all tracks [(s, l)] from the shape, concatenated (each track's mean offset as
-    its l̄, its own offset not removed)."""
+    """Lateral residuals of all tracks [(s, l)] from the shape, concatenated (their own offsets not
+    removed)."""
     S = np.concatenate([s for s, _ in tracks])
-    Lb = np.concatenate([np.full(s.size, l.mean()) for s, l in tracks])
+    Lb = np.concatenate([np.full(s.size, _lane_offset(s, l)) for s, l in tracks])
     return np.concatenate([l for _, l in tracks]) - _design(S, Lb, s0) @ coef
 
 
@@ -405,9 +412,7 @@ class RoadModel:
         as not: the headings on both sides fix it), and terms that are no longer significant then leave."""
         if len(tracks) < 3:
             return None
-        # a lane's offset where the trajectory comes nearest the station: its mean would add the bend's
-        # sagitta over the stretch seen (metres on a tight bend, of opposite sign on an S-curve's two sides)
-        lbars = np.array([l[np.argmin(np.abs(s))] for s, l in tracks])
+        lbars = np.array([_lane_offset(s, l) for s, l in tracks])
         owner = np.concatenate([np.full(s.size, j) for j, (s, _) in enumerate(tracks)])
         S = np.concatenate([s for s, _ in tracks])
         Lb = lbars[owner]
