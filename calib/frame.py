@@ -9,8 +9,9 @@ lies in the plane both constructions are the same.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 
 def road_frame(x_sensor: np.ndarray, normal_sensor: np.ndarray, x_in_plane: bool = True) -> np.ndarray:
@@ -33,6 +34,10 @@ def road_frame(x_sensor: np.ndarray, normal_sensor: np.ndarray, x_in_plane: bool
 
 
 def euler_rpy_deg(R: np.ndarray) -> tuple[float, float, float]:
-    """(roll, pitch, yaw) in degrees of R = Rz(yaw) Ry(pitch) Rx(roll)."""
-    yaw, pitch, roll = Rotation.from_matrix(R).as_euler("ZYX", degrees=True)
-    return float(roll), float(pitch), float(yaw)
+    """(roll, pitch, yaw) in degrees of R = Rz(yaw) Ry(pitch) Rx(roll), R orthonormal (3, 3), |pitch| < 90°.
+    Closed form (scipy's Rotation, same angles, cost a tenth of the calibrator's frame in the default
+    scenario): R[2] = (-sin p, cos p sin r, cos p cos r), R[:, 0] = cos p (cos y, sin y, ·)."""
+    roll = math.atan2(R[2, 1], R[2, 2])
+    pitch = math.atan2(-R[2, 0], math.hypot(R[2, 1], R[2, 2]))
+    yaw = math.atan2(R[1, 0], R[0, 0])
+    return math.degrees(roll), math.degrees(pitch), math.degrees(yaw)

@@ -439,30 +439,60 @@ class RoadModel:
             return None
         lbar_mid = float(np.median(lbars))
 
+        def grid_fits(vs: np.ndarray, cols) -> tuple[np.ndarray, np.ndarray]:
+            """The least-squares fit on `cols` at each trial place vs (G,) at once: (SSE (G,), coef (G, p)),
+            inf and nan where the normal matrix is ill-conditioned (`_ill_conditioned`). Only the jump's columns change with the place, so the fixed
+            columns' products are formed once."""
+            kink = [j for j, c in enumerate(cols) if c in _KINK]
+            fixed = [j for j, c in enumerate(cols) if c not in _KINK]
+            F = Phi[:, [cols[j] for j in fixed]] / scale[[cols[j] for j in fixed]]  # (N, f)
+            d = S[:, None] - vs[None, :]
+            shapes = {}
+            K = np.empty((len(kink), S.size, vs.size))  # (k, N, G)
+            for i, j in enumerate(kink):
+                c = cols[j]
+                base = c - (c in _ACROSS)  # 3: d|d|, 8: d+², 10: d-², and each one's lbar multiple
+                if base not in shapes:
+                    shapes[base] = (d * np.abs(d) if base == 3 else np.maximum(d if base == 8 else -d, 0.0) ** 2)
+                K[i] = centre(shapes[base] * Lb[:, None] if c in _ACROSS else shapes[base]) / scale[c]
+            p = len(cols)
+            M = np.empty((vs.size, p, p))
+            b = np.empty((vs.size, p))
+            fi, ki = np.array(fixed, int), np.array(kink, int)
+            M[:, fi[:, None], fi[None, :]] = F.T @ F
+            FK = np.einsum("nf,knG->Gfk", F, K)
+            M[:, fi[:, None], ki[None, :]] = FK
+            M[:, ki[:, None], fi[None, :]] = FK.transpose(0, 2, 1)
+            M[:, ki[:, None], ki[None, :]] = np.einsum("inG,jnG->Gij", K, K)
+            b[:, fi] = F.T @ L
+            b[:, ki] = np.einsum("knG,n->Gk", K, L)
+            w = np.linalg.eigvalsh(M)
+            ok = (w[:, 0] > 0.0) & (w[:, -1] <= 1e12 * w[:, 0])  # `_ill_conditioned`, per place
+            coef = np.full((vs.size, p), np.nan)
+            coef[ok] = np.linalg.solve(M[ok], b[ok][:, :, None])[:, :, 0]
+            R = L[:, None] - F @ coef[:, fi].T - np.einsum("knG,Gk->nG", K, coef[:, ki])
+            sse = np.where(ok, np.einsum("nG,nG->G", R, R), np.inf)
+            return sse, coef
+
         def place(cols):
             """Where the curvature jumps (coarse grid, then finer): (s0, its fit, the tangent's spread over
             the places the data cannot tell from the best)."""
-            def sse(v):
-                r = self._coef(centred(v) / scale, L, cols)
-                return (np.inf, None) if r is None else (float(r[1] @ r[1]), r)
-
-            def slope_of(res, v: float) -> float:
-                return float((_slope_row(lbar_mid, v)[cols] / scale[cols]) @ res[0])
+            def slope_of(coef: np.ndarray, v: float) -> float:
+                return float((_slope_row(lbar_mid, v)[cols] / scale[cols]) @ coef)
 
             grid = np.arange(-0.8 * window_m, 0.8 * window_m + 1e-9, 2.0)
-            fits = [sse(v) for v in grid]
-            vals = np.array([f[0] for f in fits])
+            vals, coefs = grid_fits(grid, cols)
             v0 = float(grid[int(np.argmin(vals))])
             fine = np.arange(v0 - 2.0, v0 + 2.0 + 1e-9, 0.25)
-            v0 = float(fine[int(np.argmin([sse(v)[0] for v in fine]))])
+            v0 = float(fine[int(np.argmin(grid_fits(fine, cols)[0]))])
             res = self._ls(centred(v0) / scale, L, starts, cols)
             if res is None:
                 return None
             sse_min = float(res[2] @ res[2])
             # the jump's place is often poorly fixed, and the tangent moves with it: SSE within four
             # per-trajectory variances (positions along one trajectory are not independent)
-            alike = [i for i, f in enumerate(fits) if f[1] is not None and vals[i] <= sse_min * (1.0 + 4.0 / n)]
-            slopes = [slope_of(fits[i][1], float(grid[i])) for i in alike] + [slope_of(res, v0)]
+            alike = np.flatnonzero(vals <= sse_min * (1.0 + 4.0 / n))
+            slopes = [slope_of(coefs[i], float(grid[i])) for i in alike] + [slope_of(res[0], v0)]
             return v0, res, 0.5 * float(np.ptp(slopes))
 
         # a shape term per two trajectories beyond the first two, and terms that vary across the road only
@@ -547,16 +577,6 @@ class RoadModel:
         small = float(_T95[min(dof, len(_T95)) - 1]) / 1.96
         sigma = float(np.hypot(small * np.sqrt(max(g @ cov @ g, 0.0)), s0_spread))
         return coef, slope, sigma, float(np.sqrt(np.mean(r * r))), s0, n, tuple(cols)
-
-    @staticmethod
-    def _coef(A, L, cols):
-        """(coef, residuals) of L on A[:, cols], or None if singular: `_ls` without the covariance."""
-        B = A[:, cols]
-        M = B.T @ B
-        if _ill_conditioned(M):
-            return None
-        coef = np.linalg.solve(M, B.T @ L)
-        return coef, L - B @ coef
 
     @staticmethod
     def _ls(A, L, starts, cols):

@@ -329,10 +329,10 @@ def test_a_calibrator_failing_n_frames_in_a_row_stops_the_run_incomplete_with_ex
     result = run_scenario(scenario, tmp_path, progress=False)
     summary = json.loads((tmp_path / "summary.json").read_text())
     rows = read_metrics(tmp_path)
-    # frames 4, 5, 6 fail; the loop learns it while frame 7 is calibrated (one frame behind), scores 7, stops
-    assert summary["complete"] is False and summary["frames"] == len(rows) == result.frames == 8
-    assert [r["calib_error"] for r in rows] == [""] * 4 + ["RuntimeError: calibrator broke"] * 4
-    assert summary["faults"]["calibrator_failures"] == 4
+    # frames 4, 5, 6 fail: the run stops at 6, whichever later frames were in flight
+    assert summary["complete"] is False and summary["frames"] == len(rows) == result.frames == 7
+    assert [r["calib_error"] for r in rows] == [""] * 4 + ["RuntimeError: calibrator broke"] * 3
+    assert summary["faults"]["calibrator_failures"] == 3
     assert "failed 3 frames in a row" in result.failure and summary["faults"]["stopped"] == result.failure
     assert not result.interrupted
     path = tmp_path / "s.toml"

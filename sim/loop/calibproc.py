@@ -36,7 +36,7 @@ _ALIGN = 64  # bytes: each array starts on a cache line
 
 
 class ThreadStage:
-    """The calibrator on one thread of this process, one frame behind the scan."""
+    """The calibrator on one thread of this process, behind the scan (frames queue in order)."""
 
     def __init__(self, make: Callable[[], object]) -> None:
         self.feeder = CalibratorFeeder(make)
@@ -74,7 +74,7 @@ def _make(spec: _Spec):
 class ProcessStage:
     """The calibrator in a worker process; scans in shared memory, outcomes back in submission order."""
 
-    def __init__(self, name: str, params: dict) -> None:
+    def __init__(self, name: str, params: dict, in_flight: int = 2) -> None:
         from calib import make_calibrator
 
         # made here too: a bad key raises now, as on the thread, and the oracle flag is known at once
@@ -85,7 +85,8 @@ class ProcessStage:
         self._proc = ctx.Process(target=_worker, args=(child, self._spec), name="roadcal-calibrator", daemon=True)
         self._proc.start()
         child.close()
-        self._blocks: list[shared_memory.SharedMemory | None] = [None, None]  # frame k uses block k % 2
+        # frame k uses block k % in_flight: the frames sent and not yet answered
+        self._blocks: list[shared_memory.SharedMemory | None] = [None] * max(int(in_flight), 1)
         self._sent = 0
         self._waiting: deque[_Handle] = deque()
         self._dead = ""  # why the worker is gone, once it is
@@ -112,12 +113,12 @@ class ProcessStage:
 
     def submit(self, delivery: Delivery) -> _Handle:
         self._start()
-        while len(self._waiting) >= 2:  # block k % 2 is free once frame k - 2 is answered
+        while len(self._waiting) >= len(self._blocks):  # block k % m is free once frame k - m is answered
             self._waiting.popleft().outcome = self._next_outcome()
         handle = _Handle(self)
         self._waiting.append(handle)
         if not self._dead:
-            slot = self._sent % 2
+            slot = self._sent % len(self._blocks)
             layout = self._pack(slot, delivery.scans)
             names = tuple(b.name for b in self._blocks if b is not None)
             try:
@@ -180,6 +181,12 @@ class ProcessStage:
         self.failures += bool(outcome.error)
         return outcome
 
+    def _poll(self, handle: _Handle) -> bool:
+        """Take the answers already in the pipe, without waiting; True once `handle`'s has come."""
+        while handle.outcome is None and self._waiting and (self._dead or self._conn.poll()):
+            self._waiting.popleft().outcome = self._next_outcome()
+        return handle.outcome is not None
+
     def _resolve(self, handle: _Handle) -> None:
         while handle.outcome is None and self._waiting:
             self._waiting.popleft().outcome = self._next_outcome()
@@ -212,6 +219,9 @@ class _Handle:
     def __init__(self, stage: ProcessStage) -> None:
         self._stage = stage
         self.outcome: Outcome | None = None
+
+    def done(self) -> bool:
+        return self._stage._poll(self)
 
     def result(self) -> Outcome:
         self._stage._resolve(self)
@@ -254,6 +264,6 @@ def _worker(conn, spec: _Spec) -> None:
 
 
 def _unpack(block: shared_memory.SharedMemory, stamp: float, entry: list) -> Scan:
-    """A Scan of private copies of the arrays in `block` (the loop reuses the block two frames on)."""
+    """A Scan of private copies of the arrays in `block` (the loop reuses the block once the frame is answered)."""
     arrays = {f: np.ndarray(shape, dtype, buffer=block.buf, offset=off).copy() for f, dtype, shape, off in entry}
     return Scan(stamp=stamp, **arrays)

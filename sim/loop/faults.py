@@ -178,16 +178,15 @@ class CalibratorFeeder:
         return Outcome(self.last, time.perf_counter() - t0, error, self.failures_in_a_row)
 
 
-def fault_summary(scenario, rows, injector: FaultInjector, feeder: CalibratorFeeder,
-                  failure: str) -> dict:
-    """summary.json `faults`: frames each kind was active in, the calibrator's failures (count, the first
-    few messages, why the run stopped), and each restart's re-convergence (as a bump's response).
-    rows : sim.loop.score.RowLog"""
+def fault_summary(scenario, rows, injector: FaultInjector, failure: str) -> dict:
+    """summary.json `faults`: frames each kind was active in, the calibrator's failures in the scored
+    frames (count, the first few messages, why the run stopped), and each restart's re-convergence (as a
+    bump's response). rows : sim.loop.score.RowLog"""
     from sim.loop.score import reconvergence
 
     return {
         "frames_with": dict(injector.frames_with),
-        "calibrator_failures": feeder.failures,
+        "calibrator_failures": rows.n_calib_errors,
         "first_errors": [{"frame": f, "error": e} for f, e in rows.calib_errors],
         "stopped": failure or None,
         "restarts": [{"at_s": ev.at_s, "response": reconvergence(rows, ev.at_s)}

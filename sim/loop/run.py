@@ -15,6 +15,7 @@ import signal
 import sys
 import threading
 import time
+from collections import deque
 from collections.abc import Sequence
 from concurrent.futures import Future
 from dataclasses import dataclass
@@ -200,6 +201,11 @@ def run_shared(targets: Sequence[tuple[Scenario, Path | None]], *, progress: boo
             signal.signal(signal.SIGTERM, previous[1])
 
 
+# frames a calibrator may be behind the scan: a fit that takes several frames' time (tens of ms on a busy
+# road) then delays the scan only when more are queued, and the cheap frames after it catch up
+IN_FLIGHT = 4
+
+
 @dataclass
 class _Frame:
     """One frame between its scan and its scoring: the calibrator may still be working on it."""
@@ -221,14 +227,16 @@ def calibrator_stage(scenario: Scenario):
     # the one seed reaches the calibrator too (its RANSAC draws), unless the scenario sets calibrator.seed
     name, params = scenario.calibrator.name, {"seed": scenario.seed, **scenario.calibrator.params}
     if scenario.calibrator.runs_in == "process":
-        return ProcessStage(name, params)
+        return ProcessStage(name, params, in_flight=IN_FLIGHT + 1)  # the feed's queue, and the frame just sent
     return ThreadStage(lambda: make_calibrator(name, **params))
 
 
 class _Feed:
-    """One calibrator fed by the run's frames, into its own run folder: it calibrates one frame behind the
-    scan, on its own thread or process (deliveries stay in frame order), then scores and records the
-    finished frames (metrics rows, positioning, the recording, exported frames)."""
+    """One calibrator fed by the run's frames, into its own run folder: it calibrates up to
+    IN_FLIGHT frames behind the scan, on its own thread or process (deliveries stay in frame order), then
+    scores and records the finished frames in order (metrics rows, positioning, the recording, exported
+    frames). A frame whose fit costs several frames' time then holds the scan up only once the queue is
+    full, and the frames after it catch up."""
 
     def __init__(self, scenario: Scenario, out: Path, world: World, progress: Progress | None,
                  stream_url: str | None, stage) -> None:
@@ -254,23 +262,27 @@ class _Feed:
         self.calibrate_s = 0.0
         self.uncertainty_deg: float | None = None  # the last scored frame's estimate's
         self.failure = ""  # set once the calibrator failed max_consecutive_failures frames in a row
-        self.pending: _Frame | None = None
+        self.pending: deque[_Frame] = deque()  # submitted, not yet scored, in frame order
 
     def calibrate(self, frame: _Frame, delivery, clock: StageClock) -> None:
-        """Hand the frame's delivery to the calibrator; score and record the previous frame meanwhile.
-        `delivery` carries the true instance labels: only the oracle keeps them."""
+        """Hand the frame's delivery to the calibrator; score and record the earlier frames it has done,
+        waiting for the oldest only when IN_FLIGHT are in hand. `delivery` carries the true instance
+        labels: only the oracle keeps them."""
         if not self.oracle:
             delivery = dataclasses.replace(delivery, scans=tuple(dataclasses.replace(s, instance=None)
                                                                  for s in delivery.scans))
-        frame = dataclasses.replace(frame, estimate=self.stage.submit(delivery))
-        self.flush(clock)
-        self.pending = frame
+        self.pending.append(dataclasses.replace(frame, estimate=self.stage.submit(delivery)))
+        while self.pending and not self.failure and (len(self.pending) > IN_FLIGHT
+                                                     or self.pending[0].estimate.done()):
+            self.finish(self.pending.popleft(), clock)
 
     def flush(self, clock: StageClock) -> None:
-        """Score and record the frame in hand, if any."""
-        if self.pending is not None:
-            f, self.pending = self.pending, None
-            self.finish(f, clock)
+        """Score and record the frames in hand, up to the one at which the calibrator failed
+        max_consecutive_failures in a row (the frames after it are dropped, however many were in flight:
+        the rows do not depend on timing)."""
+        while self.pending and not self.failure:
+            self.finish(self.pending.popleft(), clock)
+        self.pending.clear()
 
     def finish(self, f: _Frame, clock: StageClock) -> None:
         from sim.sensor.pcd import write_pcd
@@ -348,8 +360,8 @@ def _run(targets: Sequence[tuple[Scenario, Path | None]], progress: bool, stop: 
     faults = FaultInjector(scenario.events, frame_period_s, rng["faults"])
     clock = StageClock()  # restarted once SUMO runs; this one only times a failed start
     finished = False
-    # Each calibrator runs on its own thread (or process), one frame behind: frame k is calibrated while
-    # SUMO steps and the LiDAR scans frame k+1 (both release the GIL in numpy and Embree).
+    # Each calibrator runs on its own thread (or process), up to IN_FLIGHT frames behind: frame k is
+    # calibrated while SUMO steps and the LiDAR scans the next ones (both release the GIL in numpy and Embree).
     active = list(feeds)  # a feed whose calibrator kept failing stops; the others go on
     try:
         with TrafficSim(scenario, world.network, seed=scenario.seed) as traffic:
@@ -400,7 +412,7 @@ def _run(targets: Sequence[tuple[Scenario, Path | None]], progress: bool, stop: 
         for feed in feeds:
             complete = finished and not feed.failure
             summary = _summary(feed.scenario, feed, clock, build_s, complete=complete, oracle=feed.oracle)
-            summary["faults"] = fault_summary(feed.scenario, feed.rows, faults, feed.stage, feed.failure)
+            summary["faults"] = fault_summary(feed.scenario, feed.rows, faults, feed.failure)
             (feed.out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n", encoding="utf-8")
             results.append(RunResult(out_dir=feed.out, frames=len(feed.rows),
                                      interrupted=not complete and not feed.failure, summary=summary,
