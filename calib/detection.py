@@ -210,7 +210,8 @@ def describe_clusters(
         # bend a vehicle is turned against the overall X, and its near corner, not its side, would be the
         # extreme: half its length times the turn)
         uc = np.broadcast_to(u, centroid.shape) if heading is None else heading(centroid)
-        wc = np.cross(normal, uc)
+        wc = np.column_stack([normal[1] * uc[:, 2] - normal[2] * uc[:, 1], normal[2] * uc[:, 0] - normal[0] * uc[:, 2],
+                              normal[0] * uc[:, 1] - normal[1] * uc[:, 0]])  # normal × uc (np.cross: 3× the time)
         # q: lateral distance towards the sensor's side of the cluster; the near side is its low end. Its
         # minimum is pulled towards the sensor by range noise, the more the more points (abeam); the
         # median of the points within side_band_m of it is not (side points spread evenly about it)

@@ -19,6 +19,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from calib.frame import cross3
+
 
 @dataclass(frozen=True)
 class VehicleDirection:
@@ -126,7 +128,7 @@ def track_direction(positions: np.ndarray, times: np.ndarray,
     curved = False
     if normal is not None and positions.shape[0] >= 6:
         c = positions.mean(axis=0)
-        w = np.cross(normal, u)
+        w = cross3(normal, u)
         w /= np.linalg.norm(w)
         sa, lat = (positions - c) @ u, (positions - c) @ w
         # is it curved? a parabola's curvature term against its standard error
@@ -163,7 +165,7 @@ def track_direction(positions: np.ndarray, times: np.ndarray,
 
 def angle_deg(a: np.ndarray, b: np.ndarray) -> float:
     """Angle between unit vectors a and b, degrees."""
-    return float(np.degrees(np.arctan2(np.linalg.norm(np.cross(a, b)), a @ b)))
+    return float(np.degrees(np.arctan2(np.linalg.norm(cross3(a, b)), a @ b)))
 
 
 class DirectionStats:
@@ -246,7 +248,7 @@ class DirectionStats:
             return None
         d = direction if direction @ x >= 0 else -direction
         mag = angle_deg(x, d)
-        return mag if np.cross(x, d) @ normal >= 0 else -mag
+        return mag if cross3(x, d) @ normal >= 0 else -mag
 
     def gate(self) -> float:
         """Outlier gate, degrees: 4 robust sigmas of the recent accepted residuals, within

@@ -14,6 +14,12 @@ import math
 import numpy as np
 
 
+def cross3(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """a × b of two (3,) vectors: the same products as np.cross, without its broadcasting machinery (a
+    twentieth of its time; the calibrator takes several a frame)."""
+    return np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
+
+
 def road_frame(x_sensor: np.ndarray, normal_sensor: np.ndarray, x_in_plane: bool = True) -> np.ndarray:
     """(3, 3) float64 R_road_sensor whose rows are X, Y, Z in sensor coordinates.
 
@@ -27,9 +33,9 @@ def road_frame(x_sensor: np.ndarray, normal_sensor: np.ndarray, x_in_plane: bool
         x = x - (x @ n) * n
     x = x / np.linalg.norm(x)
     x = x if x[0] >= 0 else -x
-    y = np.cross(n, x)  # ⊥ X and in the road plane: the paper's intersection line
+    y = cross3(n, x)  # ⊥ X and in the road plane: the paper's intersection line
     y /= np.linalg.norm(y)
-    z = np.cross(x, y)
+    z = cross3(x, y)
     return np.vstack([x, y, z])
 
 

@@ -21,6 +21,7 @@ from numba import njit
 from calib.api import Diagnostics, Scan
 from calib.background import RangeBackground
 from calib.detection import Detections, cluster_points, describe_clusters
+from calib.frame import cross3
 from calib.ground import GroundModel
 from calib.params import Wen2023Params
 from calib.rangeimage import BeamTable, ColumnModel, azimuth_rad, column_spacing_rad, pixel_index
@@ -195,7 +196,7 @@ class Frontend:
             fg_idx = np.flatnonzero(fg)
             fg_pts = np.take(pts, fg_idx, axis=0)
             if labels is None:
-                axes = None if u is None else np.vstack([u, np.cross(normal, u), normal])
+                axes = None if u is None else np.vstack([u, cross3(normal, u), normal])
                 labels = cluster_points(fg_pts, p.cluster_voxel_m, axes, p.cluster_along_voxel_m)
             dets = describe_clusters(fg_pts, t_rel[fg_idx], labels, normal, self.ground.d, u,
                                      p.cluster_min_points, p.cluster_max_extent_m, _MIN_VEHICLE_HEIGHT_M,

@@ -22,26 +22,45 @@ class Plane:
     inliers: np.ndarray  # (n,) bool over the fitted points
 
 
-def _refit(points: np.ndarray, mask: np.ndarray) -> tuple[np.ndarray, float]:
-    """Least-squares plane through points[mask]: the smallest principal axis of their scatter."""
-    q = points[mask]
-    c = q.mean(axis=0)
-    _, vec = np.linalg.eigh(np.cov((q - c).T))
-    n = vec[:, 0]
-    n = n if n[2] >= 0 else -n
-    return n, float(-n @ c)
-
-
 def _finish(points, normal, d, threshold_m, cos_tilt) -> Plane | None:
-    # refit on all inliers, twice (the second pass drops the hypothesis' own noise)
+    # refit on all inliers, twice (the second pass drops the hypothesis' own noise): the least-squares
+    # plane through them is the smallest principal axis of their scatter
     for _ in range(2):
-        mask = np.abs(points @ normal + d) < threshold_m
-        if np.count_nonzero(mask) < 3:
+        count, centre, scatter = _inlier_scatter(points, normal, d, threshold_m)
+        if count < 3:
             return None
-        normal, d = _refit(points, mask)
+        _, vec = np.linalg.eigh(scatter)
+        normal = vec[:, 0] if vec[2, 0] >= 0 else -vec[:, 0]
+        d = float(-normal @ centre)
     if normal[2] < cos_tilt:
         return None
     return Plane(normal, d, np.abs(points @ normal + d) < threshold_m)
+
+
+@njit(cache=True, nogil=True)
+def _inlier_scatter(points, normal, d, threshold_m):
+    """Of the points (n, 3) float64 within threshold_m of the plane (normal (3,), d): (count, centre (3,),
+    scatter (3, 3) about the centre), in two passes (np.cov's overhead was most of a fit)."""
+    nx, ny, nz = normal[0], normal[1], normal[2]
+    count = 0
+    s = np.zeros(3)
+    for i in range(points.shape[0]):
+        x, y, z = points[i, 0], points[i, 1], points[i, 2]
+        if abs(x * nx + y * ny + z * nz + d) < threshold_m:
+            count += 1
+            s[0] += x
+            s[1] += y
+            s[2] += z
+    c = s / max(count, 1)
+    m = np.zeros((3, 3))
+    for i in range(points.shape[0]):
+        x, y, z = points[i, 0], points[i, 1], points[i, 2]
+        if abs(x * nx + y * ny + z * nz + d) < threshold_m:
+            v = (x - c[0], y - c[1], z - c[2])
+            for a in range(3):
+                for b in range(3):
+                    m[a, b] += v[a] * v[b]
+    return count, c, m
 
 
 def ransac_plane(
@@ -66,19 +85,24 @@ def ransac_plane(
     if not np.any(ok):
         return None
     d = -np.einsum("ij,ij->i", nrm, a)
-    counts = _inlier_counts(points @ nrm.T, d, threshold_m)  # numpy's product, then one fused pass
+    counts = _inlier_counts(points, nrm, d, threshold_m)
     counts[~ok] = -1
     best = int(np.argmax(counts))
     return _finish(points, nrm[best], float(d[best]), threshold_m, cos_tilt)
 
 
 @njit(cache=True, nogil=True)
-def _inlier_counts(dist, d, threshold_m):
-    """(K,) int64: per column k, the rows with |dist[i, k] + d[k]| < threshold_m; dist (n, K) float64."""
-    counts = np.zeros(dist.shape[1], np.int64)
-    for i in range(dist.shape[0]):
-        for k in range(dist.shape[1]):
-            counts[k] += abs(dist[i, k] + d[k]) < threshold_m
+def _inlier_counts(points, nrm, d, threshold_m):
+    """(K,) int64: per hypothesis k (nrm (K, 3), d (K,)), the points (n, 3) float64 with
+    |nrm[k]·p + d[k]| < threshold_m, in one pass (no (n, K) distance matrix); the hypotheses' components
+    in contiguous rows, so the inner loop over them is vectorised."""
+    nx, ny, nz = nrm[:, 0].copy(), nrm[:, 1].copy(), nrm[:, 2].copy()
+    K = nrm.shape[0]
+    counts = np.zeros(K, np.int64)
+    for i in range(points.shape[0]):
+        x, y, z = points[i, 0], points[i, 1], points[i, 2]
+        for k in range(K):
+            counts[k] += abs(x * nx[k] + y * ny[k] + z * nz[k] + d[k]) < threshold_m
     return counts
 
 

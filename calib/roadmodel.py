@@ -27,6 +27,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from calib.frame import cross3
+
 
 @dataclass(frozen=True)
 class RoadFit:
@@ -299,7 +301,7 @@ class RoadModel:
 
     def _frame_coords(self, x: np.ndarray, normal: np.ndarray, leave_out: tuple[int, int] | None = None):
         """Each kept trajectory in the frame (x, n × x, n) at the sensor's foot: lists of (s, l, t) arrays."""
-        y = np.cross(normal, x)
+        y = cross3(normal, x)
         y /= np.linalg.norm(y)
         return [(p @ x, p @ y, t) for p, t in self._current(leave_out)], y
 
@@ -334,7 +336,7 @@ class RoadModel:
         def turn_deg(other: RoadFit | None) -> float | None:
             if other is None:
                 return None
-            c = float(np.cross(fit.tangent, other.tangent) @ normal)
+            c = float(cross3(fit.tangent, other.tangent) @ normal)
             return float(np.degrees(np.arcsin(np.clip(c, -1.0, 1.0))))
 
         model = [turn_deg(self.fit(fit.tangent, normal, 1, window_m=self.window_m * k)) for k in windows]

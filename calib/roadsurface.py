@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from calib.frame import cross3
 from calib.ground import ransac_plane
 
 _SCALE_M = 50.0  # monomials in units of 50 m: the normal equations stay well conditioned
@@ -72,7 +73,7 @@ class RoadSurface:
         if q.shape[0] < 10:
             return
         if self._axes is None:
-            self._axes = np.vstack([fit.x, fit.y, np.cross(fit.x, fit.y)])
+            self._axes = np.vstack([fit.x, fit.y, cross3(fit.x, fit.y)])
         if self._coef is not None:
             r = q @ self._axes.T
             near = np.abs(r[:, 2] - _monomials(r[:, 0], r[:, 1]) @ self._coef) < self.gate_m

@@ -157,8 +157,11 @@ class CalibratorConfig:
     name: str = "centreline"
     # the loop records a frame whose update raises and goes on; this many in a row stop the run (exit 1)
     max_consecutive_failures: int = num(10, 1, 1000000)
-    # where the calibrator works: a thread of the loop's process, or its own process (sim.loop.calibproc)
-    runs_in: Literal["thread", "process"] = "thread"
+    # where the calibrator works: a thread of the loop's process, or its own process (sim.loop.calibproc);
+    # auto: its own process for frames of >= 131,072 rays (cast on several threads, whose Python glue a
+    # calibrator thread holds up on the GIL: the headline loop 2.7 -> 2.1 s), a thread below (as fast, and
+    # no process to start)
+    runs_in: Literal["auto", "thread", "process"] = "auto"
     params: dict = field(default_factory=dict)  # the calibrator's own keys, checked by the calibrator
 
 

@@ -124,3 +124,18 @@ def test_ctrl_c_flushes_and_the_worker_is_gone(tmp_path):
     while time.monotonic() < deadline and any(Path(f"/proc/{w}").exists() for w in workers):
         time.sleep(0.1)
     assert not any(Path(f"/proc/{w}").exists() for w in workers)
+
+
+def test_a_script_without_the_main_guard_starts_the_worker_without_running_again(tmp_path):
+    """Spawn re-imports the caller's script in the worker unless it is hidden: an unguarded script would
+    run its body twice and the worker's own start would fail there."""
+    marker = tmp_path / "ran.txt"
+    script = tmp_path / "unguarded.py"
+    script.write_text(
+        f"import sys\nsys.path.insert(0, {str(Path(__file__).resolve().parents[1])!r})\n"
+        f"with open({str(marker)!r}, 'a') as f:\n    f.write('x')\n"
+        "from sim.loop.calibproc import ProcessStage\n"
+        "stage = ProcessStage('centreline', {})\nstage.ready()\nstage.close()\nprint('started')\n")
+    out = subprocess.run([sys.executable, str(script)], check=False, capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0 and "started" in out.stdout, out.stderr[-2000:]
+    assert marker.read_text() == "x"  # once: the worker did not run the script

@@ -12,14 +12,15 @@ dies (killed, crashed) makes every later frame fail with that reason, so the loo
 calibrator.max_consecutive_failures stops the feed as it would for a failing calibrator. The worker
 ignores Ctrl-C and SIGTERM (the loop decides when to stop, and flushes) and ends when the loop closes the
 stage or the pipe breaks (the loop died); `close` waits for it, then terminates it. It is spawned, not
-forked (the loop's process holds SUMO, Embree and rerun threads), so a script that runs the loop in this
-mode needs the `if __name__ == "__main__":` guard, as for any spawned process.
+forked (the loop's process holds SUMO, Embree and rerun threads), without the caller's script (a script
+that runs the loop needs no `if __name__ == "__main__":` guard).
 """
 
 from __future__ import annotations
 
 import multiprocessing as mp
 import signal
+import sys
 from collections import deque
 from collections.abc import Callable
 from concurrent.futures import Future, ThreadPoolExecutor
@@ -83,7 +84,7 @@ class ProcessStage:
         ctx = mp.get_context("spawn")  # never fork a process that holds SUMO, Embree and rerun threads
         self._conn, child = ctx.Pipe()
         self._proc = ctx.Process(target=_worker, args=(child, self._spec), name="roadcal-calibrator", daemon=True)
-        self._proc.start()
+        _start_without_main(self._proc)
         child.close()
         # frame k uses block k % in_flight: the frames sent and not yet answered
         self._blocks: list[shared_memory.SharedMemory | None] = [None] * max(int(in_flight), 1)
@@ -211,6 +212,22 @@ class ProcessStage:
                 block.close()
                 block.unlink()
                 self._blocks[i] = None
+
+
+def _start_without_main(proc: mp.Process) -> None:
+    """Start a spawned process without running the caller's script again in it. Spawn re-imports __main__
+    (by its spec's name, else by its file) so that functions defined there unpickle; the worker's are all
+    in this module, and an unguarded script (no `if __name__ == "__main__":`) would run its whole body
+    again there and fail. multiprocessing leaves a __main__ with neither alone (as in an interactive
+    session): they are hidden while it reads them, in start()."""
+    main = sys.modules["__main__"]
+    saved = {k: main.__dict__[k] for k in ("__spec__", "__file__") if k in main.__dict__}
+    main.__spec__ = None
+    main.__dict__.pop("__file__", None)
+    try:
+        proc.start()
+    finally:
+        main.__dict__.update(saved)
 
 
 class _Handle:

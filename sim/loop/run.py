@@ -219,6 +219,18 @@ class _Frame:
     faults: tuple[str, ...] = ()  # fault kinds active in the frame
 
 
+def calibrator_runs_in(scenario: Scenario) -> str:
+    """Where the scenario's calibrator works, "thread" or "process": calibrator.runs_in, with auto resolved
+    by the frame's size (sim.config.CalibratorConfig). scenario : with its native sensor filled in."""
+    from sim.sensor.catalogue import get_sensor
+    from sim.sensor.lidar import PARALLEL_FRAME_MIN_RAYS
+
+    if scenario.calibrator.runs_in != "auto":
+        return scenario.calibrator.runs_in
+    beams = len(get_sensor(scenario.sensor.model, scenario_dir(scenario)).elevation_deg)
+    return "process" if beams * scenario.sensor.columns >= PARALLEL_FRAME_MIN_RAYS else "thread"
+
+
 def calibrator_stage(scenario: Scenario):
     """The run's calibrator on a thread or in its own process (calibrator.runs_in; sim.loop.calibproc)."""
     from calib import make_calibrator
@@ -226,7 +238,7 @@ def calibrator_stage(scenario: Scenario):
 
     # the one seed reaches the calibrator too (its RANSAC draws), unless the scenario sets calibrator.seed
     name, params = scenario.calibrator.name, {"seed": scenario.seed, **scenario.calibrator.params}
-    if scenario.calibrator.runs_in == "process":
+    if calibrator_runs_in(scenario) == "process":
         return ProcessStage(name, params, in_flight=IN_FLIGHT + 1)  # the feed's queue, and the frame just sent
     return ThreadStage(lambda: make_calibrator(name, **params))
 
