@@ -157,11 +157,10 @@ class CalibratorConfig:
     name: str = "centreline"
     # the loop records a frame whose update raises and goes on; this many in a row stop the run (exit 1)
     max_consecutive_failures: int = num(10, 1, 1000000)
-    # where the calibrator works: a thread of the loop's process, or its own process (sim.loop.calibproc);
-    # auto: its own process for frames of >= 131,072 rays (cast on several threads, whose Python glue a
-    # calibrator thread holds up on the GIL: the headline loop 2.7 -> 2.1 s), a thread below (as fast, and
-    # no process to start)
-    runs_in: Literal["auto", "thread", "process"] = "auto"
+    # where the calibrator works: its own process (sim.loop.calibproc; started once per process of the
+    # loop's, then reused), or a thread of the loop's process, where it and the scan hold each other up on
+    # the GIL (the loop 1.3-1.7x slower: issue 10)
+    runs_in: Literal["thread", "process"] = "process"
     params: dict = field(default_factory=dict)  # the calibrator's own keys, checked by the calibrator
 
 

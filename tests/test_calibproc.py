@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 
 from sim.config import load_scenario, to_toml, with_overrides
+from sim.loop import calibproc
 from sim.loop.calibproc import ProcessStage
 from sim.loop.faults import Delivery
 from sim.loop.run import run_shared
@@ -68,7 +69,36 @@ def test_a_calibrator_exception_in_the_worker_is_recorded_for_its_frame_only():
         assert ok.error == "" and ok.failures_in_a_row == 0 and ok.estimate.stamp == pytest.approx(0.3)
     finally:
         stage.close()
-    assert not stage._proc.is_alive()
+    assert stage._worker in calibproc._IDLE and stage._proc.is_alive()  # handed back for the next stage
+
+
+def test_a_closed_stage_hands_its_worker_to_the_next_with_the_same_outcomes():
+    """The next stage of this process makes its calibrator in the idle worker (no new process, no start):
+    a fresh calibrator there gives the same outcomes, and a worker whose stage did not close cleanly
+    (killed) is not handed on."""
+    scans = _scans(3)
+
+    def outcomes(stage):
+        try:
+            return stage._proc.pid, [stage.submit(Delivery((s,), False, ())).result() for s in scans]
+        finally:
+            stage.close()
+
+    pid_a, a = outcomes(ProcessStage("centreline", {}))
+    pid_b, b = outcomes(ProcessStage("centreline", {}))
+    assert pid_b == pid_a and [o.error for o in b] == ["", "", ""]
+    assert [o.estimate.R.tobytes() for o in a] == [o.estimate.R.tobytes() for o in b]
+    assert [o.estimate.vehicles_fitted for o in a] == [o.estimate.vehicles_fitted for o in b]
+    stage = ProcessStage("centreline", {})
+    assert stage._proc.pid == pid_a
+    stage.submit(Delivery((scans[0],), False, ())).result()
+    os.kill(stage._proc.pid, signal.SIGKILL)
+    stage._proc.join(timeout=10)
+    stage.close()
+    assert stage._worker not in calibproc._IDLE
+    fresh = ProcessStage("centreline", {})
+    fresh.close()
+    assert fresh._proc.pid != pid_a
 
 
 def test_a_killed_worker_fails_every_later_frame_and_close_frees_the_shared_memory():

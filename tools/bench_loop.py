@@ -123,9 +123,9 @@ def _raw_calib_record_s(frame, columns: int, reps: int = 7) -> tuple[float, floa
     return float(np.median(calib)), float(np.median(record))
 
 
-def bench_case(name: str, scenario, rrd: bool, runs_in: str = "auto", repeats: int = 3) -> dict:
+def bench_case(name: str, scenario, rrd: bool, runs_in: str = "process", repeats: int = 3) -> dict:
     from sim.config import with_overrides
-    from sim.loop.run import build_world, calibrator_runs_in, run_scenario, seeds, with_native_sensor
+    from sim.loop.run import build_world, run_scenario, seeds
 
     scenario = with_overrides(scenario, **{"output.rrd": rrd, "calibrator.runs_in": runs_in})
     world = build_world(scenario, seeds(scenario.seed))
@@ -145,7 +145,7 @@ def bench_case(name: str, scenario, rrd: bool, runs_in: str = "auto", repeats: i
     logged = -(-frames // scenario.output.rrd_every_n_frames) if rrd else 0
     baseline_s = sumo_s + frames * (cast_s + calib_s) + logged * record_s
     return {"case": f"{name}, recording {'on' if rrd else 'off'}", "frames": frames, "rays": len(dirs),
-            "calibrator_runs_in": calibrator_runs_in(with_native_sensor(scenario)),
+            "calibrator_runs_in": runs_in,
             "vehicles_on_road": vehicles, "sim_s": s["sim_duration_s"], "loop_s": s["wall_s"],
             "loop_s_runs": [r["wall_s"] for r in runs],
             "realtime_factor": s["realtime_factor"], "stage_s": s["stage_wall_s"],
@@ -163,9 +163,8 @@ def main(argv: list[str] | None = None) -> int:
                         "the other benches take it: `roadcal bench --json --frames 1` is a quick run of all")
     parser.add_argument("--json", action="store_true", help="print one JSON object of the figures")
     parser.add_argument("--repeats", type=int, default=3, help="loop runs per case; the median run is reported")
-    parser.add_argument("--runs-in", choices=("auto", "thread", "process"), default="auto",
-                        help="where the calibrator works (calibrator.runs_in; default auto: its own process for "
-                        "the headline's frames, a thread for the default scenario's)")
+    parser.add_argument("--runs-in", choices=("thread", "process"), default="process",
+                        help="where the calibrator works (calibrator.runs_in; default process)")
     args = parser.parse_args(argv)
     if args.frames is not None and args.frames < 1:
         parser.error(f"--frames {args.frames}: must be >= 1")

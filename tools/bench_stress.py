@@ -8,10 +8,12 @@ the same run on the same cells (`roadcal stress` end to end: validation done, th
             is already up) is timed apart and reported, not charged.
   shared  — one cell compared across 2 calibrators on shared scans against the same cell with 1;
             ratio = wall(2 calibrators) / wall(1), target <= 1.3.
-  shared-process — the same 2 calibrators each in its own process (calibrator.runs_in = "process")
-            against the same 1-calibrator baseline (on a thread, the default).
+  shared-process — the same 2 calibrators each in its own process (calibrator.runs_in = "process", the
+            default) against the same 1-calibrator baseline on a thread.
 
-Cells: the default straight (OS1-64 1024x10, 1800 veh/h), recording off, --duration simulated seconds.
+Cells: the default straight (OS1-64 1024x10, 1800 veh/h), recording off, --duration simulated seconds,
+the calibrator on a thread (calibrator.runs_in = "thread") except in shared-process: the pool's scaling of
+cells that each keep one core busy, as before the calibrator's own process became the default.
 
     python -m tools.bench_stress [--duration S] [--json]
 """

@@ -10,17 +10,22 @@ and the Outcome comes back pickled.
 A calibrator exception is caught by the feeder and recorded per frame, wherever it runs. A worker that
 dies (killed, crashed) makes every later frame fail with that reason, so the loop's
 calibrator.max_consecutive_failures stops the feed as it would for a failing calibrator. The worker
-ignores Ctrl-C and SIGTERM (the loop decides when to stop, and flushes) and ends when the loop closes the
-stage or the pipe breaks (the loop died); `close` waits for it, then terminates it. It is spawned, not
-forked (the loop's process holds SUMO, Embree and rerun threads), without the caller's script (a script
-that runs the loop needs no `if __name__ == "__main__":` guard).
+ignores Ctrl-C and SIGTERM (the loop decides when to stop, and flushes). It is spawned, not forked (the
+loop's process holds SUMO, Embree and rerun threads), without the caller's script (a script that runs the
+loop needs no `if __name__ == "__main__":` guard). Its start (~1 s: imports, compiled kernels) is paid once
+per process: a stage that closes cleanly hands its worker back, idle, and the next stage of this process
+(a stress worker's next cell, a benchmark's next run) makes its calibrator there. An idle worker is a
+daemon: it is stopped when this process exits, and ends by itself when the pipe breaks.
 """
 
 from __future__ import annotations
 
+import atexit
 import multiprocessing as mp
 import signal
 import sys
+import threading
+import time
 from collections import deque
 from collections.abc import Callable
 from concurrent.futures import Future, ThreadPoolExecutor
@@ -72,6 +77,60 @@ def _make(spec: _Spec):
     return make_calibrator(spec.name, **spec.params)
 
 
+class _Worker:
+    """A calibrator process and its end of the pipe."""
+
+    def __init__(self) -> None:
+        ctx = mp.get_context("spawn")  # never fork a process that holds SUMO, Embree and rerun threads
+        self.conn, child = ctx.Pipe()
+        self.proc = ctx.Process(target=_worker, args=(child,), name="roadcal-calibrator", daemon=True)
+        _start_without_main(self.proc)
+        child.close()
+
+    def stop(self) -> None:
+        """End it (it finishes the frame in hand); terminated if it does not."""
+        if self.proc.is_alive():
+            try:
+                self.conn.send(("stop",))
+            except (BrokenPipeError, ConnectionError, OSError):
+                pass
+            self.proc.join(timeout=10.0)
+        if self.proc.is_alive():
+            self.proc.terminate()
+            self.proc.join(timeout=5.0)
+        self.conn.close()
+
+
+_IDLE: list[_Worker] = []  # workers handed back by closed stages, for the next ones of this process
+_IDLE_MAX = 2  # a shared run's calibrators each need one
+_IDLE_LOCK = threading.Lock()
+
+
+@atexit.register  # before multiprocessing's own exit handler, whose SIGTERM a worker ignores
+def _stop_idle() -> None:
+    with _IDLE_LOCK:
+        idle, _IDLE[:] = list(_IDLE), []
+    for worker in idle:
+        worker.stop()
+
+
+def _take_worker(spec: _Spec) -> _Worker:
+    """An idle worker told to make `spec`'s calibrator, else a new one."""
+    while True:
+        with _IDLE_LOCK:
+            worker = _IDLE.pop() if _IDLE else None
+        if worker is None:
+            worker = _Worker()
+        elif not worker.proc.is_alive():
+            worker.stop()
+            continue
+        try:
+            worker.conn.send(("make", spec))
+            return worker
+        except (BrokenPipeError, ConnectionError, OSError):
+            worker.stop()
+
+
 class ProcessStage:
     """The calibrator in a worker process; scans in shared memory, outcomes back in submission order."""
 
@@ -81,11 +140,8 @@ class ProcessStage:
         # made here too: a bad key raises now, as on the thread, and the oracle flag is known at once
         self.oracle = bool(make_calibrator(name, **params).oracle)
         self._spec = _Spec(name, dict(params))
-        ctx = mp.get_context("spawn")  # never fork a process that holds SUMO, Embree and rerun threads
-        self._conn, child = ctx.Pipe()
-        self._proc = ctx.Process(target=_worker, args=(child, self._spec), name="roadcal-calibrator", daemon=True)
-        _start_without_main(self._proc)
-        child.close()
+        self._worker = _take_worker(self._spec)
+        self._conn, self._proc = self._worker.conn, self._worker.proc
         # frame k uses block k % in_flight: the frames sent and not yet answered
         self._blocks: list[shared_memory.SharedMemory | None] = [None] * max(int(in_flight), 1)
         self._sent = 0
@@ -195,23 +251,40 @@ class ProcessStage:
             handle.outcome = Outcome(self._last, 0.0, "the calibrator process was closed", self._in_a_row + 1)
 
     def close(self) -> None:
-        """Stop the worker (it finishes the frame in hand), then free the shared memory."""
+        """Hand the worker back idle once it has answered every frame sent and let go of the calibrator
+        and the shared memory (else stop it), then free the shared memory."""
         self._waiting.clear()
-        if self._proc.is_alive():
-            try:
-                self._conn.send(("stop",))
-            except (BrokenPipeError, ConnectionError, OSError):
-                pass
-            self._proc.join(timeout=10.0)
-        if self._proc.is_alive():
-            self._proc.terminate()
-            self._proc.join(timeout=5.0)
-        self._conn.close()
+        if self._released():
+            with _IDLE_LOCK:
+                kept = len(_IDLE) < _IDLE_MAX
+                if kept:
+                    _IDLE.append(self._worker)
+            if not kept:
+                self._worker.stop()
+        else:
+            self._worker.stop()
         for i, block in enumerate(self._blocks):
             if block is not None:
                 block.close()
                 block.unlink()
                 self._blocks[i] = None
+
+
+    def _released(self, timeout_s: float = 10.0) -> bool:
+        """Ask the worker to let go of this stage's calibrator and blocks; True once it has (answers to
+        frames still in flight come first and are dropped)."""
+        if self._dead or not self._proc.is_alive() or not self._started:
+            return False
+        try:
+            self._conn.send(("release",))
+            deadline = time.monotonic() + timeout_s
+            while self._conn.poll(max(deadline - time.monotonic(), 0.0)):
+                reply = self._conn.recv()
+                if isinstance(reply, tuple) and reply == ("released",):
+                    return True
+        except (EOFError, BrokenPipeError, ConnectionError, OSError):
+            pass
+        return False
 
 
 def _start_without_main(proc: mp.Process) -> None:
@@ -245,20 +318,22 @@ class _Handle:
         return self.outcome
 
 
-def _worker(conn, spec: _Spec) -> None:
-    """The worker's loop: make the feeder, then feed every delivery in order until told to stop."""
+def _worker(conn) -> None:
+    """The worker's loop: make a calibrator when told ("make"), feed it every delivery in order, let it go
+    ("release", then idle until the next "make"), until told to stop or the pipe breaks."""
     for signum in (signal.SIGINT, signal.SIGTERM):  # the loop handles them (it flushes), then closes us
         signal.signal(signum, signal.SIG_IGN)
     from threadpoolctl import threadpool_limits
 
     threadpool_limits(limits=1, user_api="blas")  # as the loop's own process (sim.loop.run.run_shared)
-    try:
-        feeder = CalibratorFeeder(lambda: _make(spec))
-    except Exception as exc:  # noqa: BLE001 (handed to the loop, which raises it)
-        conn.send(("error", exc))
-        return
-    conn.send(("ready", feeder.last))
+    feeder = None
     blocks: dict[str, shared_memory.SharedMemory] = {}
+
+    def let_go() -> None:
+        for block in blocks.values():
+            block.close()
+        blocks.clear()
+
     try:
         while True:
             try:
@@ -267,6 +342,21 @@ def _worker(conn, spec: _Spec) -> None:
                 return
             if msg[0] == "stop":
                 return
+            if msg[0] == "make":
+                let_go()
+                try:
+                    feeder = CalibratorFeeder(lambda spec=msg[1]: _make(spec))
+                except Exception as exc:  # noqa: BLE001 (handed to the loop, which raises it)
+                    feeder = None
+                    conn.send(("error", exc))
+                    continue
+                conn.send(("ready", feeder.last))
+                continue
+            if msg[0] == "release":
+                feeder = None
+                let_go()
+                conn.send(("released",))
+                continue
             _, name, current, layout, restart = msg
             for old in [n for n in blocks if n not in current]:
                 blocks.pop(old).close()  # a block the loop replaced by a larger one
@@ -275,8 +365,7 @@ def _worker(conn, spec: _Spec) -> None:
             scans = tuple(_unpack(blocks[name], stamp, entry) for stamp, entry in layout)
             conn.send(feeder.feed(Delivery(scans=scans, restart=restart, active=())))
     finally:
-        for block in blocks.values():
-            block.close()
+        let_go()
         conn.close()
 
 

@@ -153,8 +153,11 @@ class CalibratorFeeder:
     """Hands deliveries to a calibrator made by `make()`; survives its exceptions (see the module doc)."""
 
     def __init__(self, make: Callable[[], object]) -> None:
+        from calib.jitcache import load_cached
+
         self.make = make
         self.calibrator = make()
+        load_cached("calib.")  # its kernels now, not over its first frames
         self.last = no_estimate(getattr(self.calibrator, "name", ""))
         self.failures_in_a_row = 0
         self.failures = 0

@@ -145,6 +145,7 @@ def preflight(scenario: Scenario) -> Scenario:
 
 def build_world(scenario: Scenario, rng: dict[str, np.random.Generator]) -> World:
     """Network (netconvert, cached) → mount site → static scene → LiDAR with its cached background."""
+    from calib.jitcache import load_cached
     from sim.sensor.catalogue import get_sensor
     from sim.sensor.lidar import Lidar
     from sim.sensor.mount import MountSchedule
@@ -161,6 +162,7 @@ def build_world(scenario: Scenario, rng: dict[str, np.random.Generator]) -> Worl
                                focus_world=site.sensor_origin_world, section=network.section)
     lidar = Lidar(spec, scenario.sensor, scene, vehicle_templates(), site.sensor_origin_world,
                   site.road_frame.R_world_road, rng["lidar"])
+    load_cached("sim.")  # the scan's kernels now, not over the first frames (calib.jitcache)
     return World(network=network, site=site, mount=mount, scene=scene, lidar=lidar)
 
 
@@ -219,18 +221,6 @@ class _Frame:
     faults: tuple[str, ...] = ()  # fault kinds active in the frame
 
 
-def calibrator_runs_in(scenario: Scenario) -> str:
-    """Where the scenario's calibrator works, "thread" or "process": calibrator.runs_in, with auto resolved
-    by the frame's size (sim.config.CalibratorConfig). scenario : with its native sensor filled in."""
-    from sim.sensor.catalogue import get_sensor
-    from sim.sensor.lidar import PARALLEL_FRAME_MIN_RAYS
-
-    if scenario.calibrator.runs_in != "auto":
-        return scenario.calibrator.runs_in
-    beams = len(get_sensor(scenario.sensor.model, scenario_dir(scenario)).elevation_deg)
-    return "process" if beams * scenario.sensor.columns >= PARALLEL_FRAME_MIN_RAYS else "thread"
-
-
 def calibrator_stage(scenario: Scenario):
     """The run's calibrator on a thread or in its own process (calibrator.runs_in; sim.loop.calibproc)."""
     from calib import make_calibrator
@@ -238,7 +228,7 @@ def calibrator_stage(scenario: Scenario):
 
     # the one seed reaches the calibrator too (its RANSAC draws), unless the scenario sets calibrator.seed
     name, params = scenario.calibrator.name, {"seed": scenario.seed, **scenario.calibrator.params}
-    if calibrator_runs_in(scenario) == "process":
+    if scenario.calibrator.runs_in == "process":
         return ProcessStage(name, params, in_flight=IN_FLIGHT + 1)  # the feed's queue, and the frame just sent
     return ThreadStage(lambda: make_calibrator(name, **params))
 
