@@ -10,9 +10,9 @@ and the Outcome comes back pickled.
 A calibrator exception is caught by the feeder and recorded per frame, wherever it runs. A worker that
 dies (killed, crashed) makes every later frame fail with that reason, so the loop's
 calibrator.max_consecutive_failures stops the feed as it would for a failing calibrator. The worker
-ignores Ctrl-C and SIGTERM (the loop decides when to stop, and flushes). It is spawned, not forked (the
-loop's process holds SUMO, Embree and rerun threads), without the caller's script (a script that runs the
-loop needs no `if __name__ == "__main__":` guard). Its start (~1 s: imports, compiled kernels) is paid once
+ignores Ctrl-C, and SIGTERM while it has a calibrator (the loop decides when to stop, and flushes). It is
+spawned, not forked (the loop's process holds SUMO, Embree and rerun threads), without the caller's script
+(a script that runs the loop needs no `if __name__ == "__main__":` guard). Its start (~1 s: imports, compiled kernels) is paid once
 per process: a stage that closes cleanly hands its worker back, idle, and the next stage of this process
 (a stress worker's next cell, a benchmark's next run) makes its calibrator there. An idle worker is a
 daemon: it is stopped when this process exits, and ends by itself when the pipe breaks.
@@ -321,8 +321,13 @@ class _Handle:
 def _worker(conn) -> None:
     """The worker's loop: make a calibrator when told ("make"), feed it every delivery in order, let it go
     ("release", then idle until the next "make"), until told to stop or the pipe breaks."""
-    for signum in (signal.SIGINT, signal.SIGTERM):  # the loop handles them (it flushes), then closes us
-        signal.signal(signum, signal.SIG_IGN)
+    def working(busy: bool) -> None:
+        # with a calibrator, Ctrl-C and SIGTERM are the loop's to handle (it flushes, then closes us); idle,
+        # SIGTERM ends it (multiprocessing's exit terminates a child process's daemons: no atexit runs there)
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+        signal.signal(signal.SIGTERM, signal.SIG_IGN if busy else signal.SIG_DFL)
+
+    working(False)
     from threadpoolctl import threadpool_limits
 
     threadpool_limits(limits=1, user_api="blas")  # as the loop's own process (sim.loop.run.run_shared)
@@ -344,10 +349,12 @@ def _worker(conn) -> None:
                 return
             if msg[0] == "make":
                 let_go()
+                working(True)
                 try:
                     feeder = CalibratorFeeder(lambda spec=msg[1]: _make(spec))
                 except Exception as exc:  # noqa: BLE001 (handed to the loop, which raises it)
                     feeder = None
+                    working(False)
                     conn.send(("error", exc))
                     continue
                 conn.send(("ready", feeder.last))
@@ -355,6 +362,7 @@ def _worker(conn) -> None:
             if msg[0] == "release":
                 feeder = None
                 let_go()
+                working(False)
                 conn.send(("released",))
                 continue
             _, name, current, layout, restart = msg
