@@ -146,7 +146,7 @@ def test_hostile_strings_survive_the_run_folder_and_rerun(tmp_path, monkeypatch)
     monkeypatch.setitem(registry.BUILTIN, "any-params", _AcceptsAnyParams)
     data = tomllib.loads((catalogue_dir() / "straight.toml").read_text())
     data.update(description=HOSTILE_DESCRIPTION, duration_s=1.0, output={"rrd": False},
-                calibrator={"name": "any-params", **HOSTILE_PARAMS})
+                calibrator={"name": "any-params", "runs_in": "thread", **HOSTILE_PARAMS})  # registered here only
     src = tmp_path / "hostile.toml"
     src.write_text(tomli_w.dumps(data), encoding="utf-8")  # the input file is not the writer under test
     assert main(["run", str(src), "--out", str(tmp_path / "first"), "--quiet"]) == 0

@@ -325,7 +325,8 @@ def test_a_calibrator_failing_n_frames_in_a_row_stops_the_run_incomplete_with_ex
 
     monkeypatch.setitem(registry.BUILTIN, "fails", _FailsFromFrame5)
     scenario = _short("straight", duration_s=3.0, **{"output.rrd": False, "calibrator.name": "fails",
-                                                      "calibrator.max_consecutive_failures": 3})
+                                                      "calibrator.max_consecutive_failures": 3,
+                                                      "calibrator.runs_in": "thread"})  # registered here only
     result = run_scenario(scenario, tmp_path, progress=False)
     summary = json.loads((tmp_path / "summary.json").read_text())
     rows = read_metrics(tmp_path)
