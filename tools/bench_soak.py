@@ -30,9 +30,24 @@ PAGE_MB = os.sysconf("SC_PAGE_SIZE") / 2**20
 
 
 def rss_mb() -> float:
-    """This process's resident set size, MB."""
-    with open("/proc/self/statm") as f:
-        return int(f.read().split()[1]) * PAGE_MB
+    """Resident set size of this process and its children (the calibrator's worker process, where the
+    calibrator keeps its state), MB; a child's pages of the shared scan blocks count twice (constant)."""
+    me = str(os.getpid())
+    pids = ["self"]
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            if stat.read_text().rsplit(")", 1)[1].split()[1] == me:
+                pids.append(stat.parent.name)
+        except (OSError, IndexError):
+            continue
+    total = 0.0
+    for pid in pids:
+        try:
+            with open(f"/proc/{pid}/statm") as f:
+                total += int(f.read().split()[1]) * PAGE_MB
+        except OSError:  # ended meanwhile
+            continue
+    return total
 
 
 def soak_scenario(duration_s: float, rrd: bool):
