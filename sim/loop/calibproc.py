@@ -106,8 +106,8 @@ _IDLE_MAX = 2  # a shared run's calibrators each need one
 _IDLE_LOCK = threading.Lock()
 
 
-@atexit.register  # before multiprocessing's own exit handler, whose SIGTERM a worker ignores
-def _stop_idle() -> None:
+@atexit.register  # idle workers stopped cleanly at exit (a multiprocessing child runs no atexit: its exit
+def _stop_idle() -> None:  # terminates its daemons instead, and an idle worker takes SIGTERM)
     with _IDLE_LOCK:
         idle, _IDLE[:] = list(_IDLE), []
     for worker in idle:
