@@ -172,12 +172,13 @@ def _design(s: np.ndarray, lbar: np.ndarray, s0: float = 0.0) -> np.ndarray:
     return D
 
 
-def _jump_design(s: np.ndarray, lbar: np.ndarray, s0: float) -> np.ndarray:
-    """(n, 6) the `_design` columns that carry s0 (`_KINK`, in its order)."""
+def _jump_design(s: np.ndarray, lbar: np.ndarray, s0) -> np.ndarray:
+    """(..., 6) the `_design` columns that carry s0 (`_KINK`, in its order), for s, lbar and s0 broadcast
+    against each other: s (n,), s0 a float → (n, 6); s (n, 1), s0 (G,) → (n, G, 6), a column per place."""
     k = (s - s0) * np.abs(s - s0)
     up = np.maximum(s - s0, 0.0) ** 2  # a curvature beyond s0 only: a straight road entering a bend
     down = np.maximum(s0 - s, 0.0) ** 2  # before s0 only: a bend's exit onto a straight
-    return np.column_stack([k, lbar * k, up, lbar * up, down, lbar * down])
+    return np.stack([k, lbar * k, up, lbar * up, down, lbar * down], axis=-1)
 
 
 def _design_slope(s: np.ndarray, lbar: np.ndarray, s0: float = 0.0) -> np.ndarray:
@@ -195,11 +196,11 @@ def _slope_row(lbar: float, s0: float) -> np.ndarray:
     return np.array([1.0, 0.0, 0.0, a, a * lbar, 0.0, 0.0, 0.0, up, up * lbar, down, down * lbar])
 
 
-def _ill_conditioned(M: np.ndarray) -> bool:
-    """A normal matrix (symmetric, positive semi-definite) whose condition number exceeds 1e12: its
-    eigenvalues are its singular values."""
+def _ill_conditioned(M: np.ndarray):
+    """A normal matrix (symmetric, positive semi-definite; (p, p) or a stack (G, p, p)) whose condition
+    number exceeds 1e12: its eigenvalues are its singular values. A bool, or one per matrix."""
     w = np.linalg.eigvalsh(M)
-    return not w[0] > 0.0 or w[-1] > 1e12 * w[0]
+    return ~(w[..., 0] > 0.0) | (w[..., -1] > 1e12 * w[..., 0])
 
 
 _KINK = (3, 4, 8, 9, 10, 11)  # the columns that carry s0
@@ -423,8 +424,8 @@ class RoadModel:
         starts = np.concatenate([[0], np.cumsum(counts)[:-1]])  # each trajectory's first row (rows in order)
         n = len(tracks)
 
-        def centre(P: np.ndarray) -> np.ndarray:
-            return P - (np.add.reduceat(P, starts, axis=0) / counts[:, None])[owner]
+        def centre(P: np.ndarray) -> np.ndarray:  # P (N, ...): each trajectory's rows less their mean
+            return P - (np.add.reduceat(P, starts, axis=0) / counts.reshape(-1, *[1] * (P.ndim - 1)))[owner]
 
         Phi = centre(_design(S, Lb, 0.0))
 
@@ -448,31 +449,23 @@ class RoadModel:
             kink = [j for j, c in enumerate(cols) if c in _KINK]
             fixed = [j for j, c in enumerate(cols) if c not in _KINK]
             F = Phi[:, [cols[j] for j in fixed]] / scale[[cols[j] for j in fixed]]  # (N, f)
-            d = S[:, None] - vs[None, :]
-            shapes = {}
-            K = np.empty((len(kink), S.size, vs.size))  # (k, N, G)
-            for i, j in enumerate(kink):
-                c = cols[j]
-                base = c - (c in _ACROSS)  # 3: d|d|, 8: d+², 10: d-², and each one's lbar multiple
-                if base not in shapes:
-                    shapes[base] = (d * np.abs(d) if base == 3 else np.maximum(d if base == 8 else -d, 0.0) ** 2)
-                K[i] = centre(shapes[base] * Lb[:, None] if c in _ACROSS else shapes[base]) / scale[c]
+            jump = _jump_design(S[:, None], Lb[:, None], vs)[:, :, [_KINK.index(cols[j]) for j in kink]]
+            K = centre(jump) / scale[[cols[j] for j in kink]]  # (N, G, k)
             p = len(cols)
             M = np.empty((vs.size, p, p))
             b = np.empty((vs.size, p))
             fi, ki = np.array(fixed, int), np.array(kink, int)
             M[:, fi[:, None], fi[None, :]] = F.T @ F
-            FK = np.einsum("nf,knG->Gfk", F, K)
+            FK = np.einsum("nf,nGk->Gfk", F, K)
             M[:, fi[:, None], ki[None, :]] = FK
             M[:, ki[:, None], fi[None, :]] = FK.transpose(0, 2, 1)
-            M[:, ki[:, None], ki[None, :]] = np.einsum("inG,jnG->Gij", K, K)
+            M[:, ki[:, None], ki[None, :]] = np.einsum("nGi,nGj->Gij", K, K)
             b[:, fi] = F.T @ L
-            b[:, ki] = np.einsum("knG,n->Gk", K, L)
-            w = np.linalg.eigvalsh(M)
-            ok = (w[:, 0] > 0.0) & (w[:, -1] <= 1e12 * w[:, 0])  # `_ill_conditioned`, per place
+            b[:, ki] = np.einsum("nGk,n->Gk", K, L)
+            ok = ~_ill_conditioned(M)
             coef = np.full((vs.size, p), np.nan)
             coef[ok] = np.linalg.solve(M[ok], b[ok][:, :, None])[:, :, 0]
-            R = L[:, None] - F @ coef[:, fi].T - np.einsum("knG,Gk->nG", K, coef[:, ki])
+            R = L[:, None] - F @ coef[:, fi].T - np.einsum("nGk,Gk->nG", K, coef[:, ki])
             sse = np.where(ok, np.einsum("nG,nG->G", R, R), np.inf)
             return sse, coef
 
