@@ -19,6 +19,7 @@ from sim.loop.calibproc import ProcessStage
 from sim.loop.faults import Delivery
 from sim.loop.run import run_shared
 from tools.bench_calib import SyntheticRoad, traffic
+from tools.bench_soak import child_pids
 from tools.cli import catalogue_dir
 
 
@@ -117,18 +118,6 @@ def test_a_killed_worker_fails_every_later_frame_and_close_frees_the_shared_memo
     assert not any(Path("/dev/shm", n).exists() for n in blocks)
 
 
-def _children(pid: int) -> set[int]:
-    kids = set()
-    for stat in Path("/proc").glob("[0-9]*/stat"):
-        try:
-            fields = stat.read_text().rsplit(")", 1)[1].split()
-        except OSError:
-            continue
-        if int(fields[1]) == pid:
-            kids.add(int(stat.parent.name))
-    return kids
-
-
 def test_ctrl_c_flushes_and_the_worker_is_gone(tmp_path):
     path = tmp_path / "s.toml"
     path.write_text(to_toml(_scenario("process", "centreline", duration_s=600.0)))
@@ -142,7 +131,7 @@ def test_ctrl_c_flushes_and_the_worker_is_gone(tmp_path):
         if metrics.is_file() and metrics.read_text().count("\n") > 11:
             break
         time.sleep(0.2)
-    workers = _children(proc.pid)
+    workers = child_pids(proc.pid)
     assert workers  # the calibrator's process (and multiprocessing's resource tracker)
     proc.send_signal(signal.SIGINT)
     assert proc.wait(timeout=60) == 130

@@ -29,19 +29,23 @@ WARMUP_S = 300.0  # the first 5 simulated minutes: caches fill, SUMO's network f
 PAGE_MB = os.sysconf("SC_PAGE_SIZE") / 2**20
 
 
+def child_pids(pid: int) -> set[int]:
+    """The processes whose parent is `pid` (from /proc)."""
+    kids = set()
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            if int(stat.read_text().rsplit(")", 1)[1].split()[1]) == pid:
+                kids.add(int(stat.parent.name))
+        except (OSError, IndexError, ValueError):
+            continue
+    return kids
+
+
 def rss_mb() -> float:
     """Resident set size of this process and its children (the calibrator's worker process, where the
     calibrator keeps its state), MB; a child's pages of the shared scan blocks count twice (constant)."""
-    me = str(os.getpid())
-    pids = ["self"]
-    for stat in Path("/proc").glob("[0-9]*/stat"):
-        try:
-            if stat.read_text().rsplit(")", 1)[1].split()[1] == me:
-                pids.append(stat.parent.name)
-        except (OSError, IndexError):
-            continue
     total = 0.0
-    for pid in pids:
+    for pid in ["self", *child_pids(os.getpid())]:
         try:
             with open(f"/proc/{pid}/statm") as f:
                 total += int(f.read().split()[1]) * PAGE_MB

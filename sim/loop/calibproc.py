@@ -12,9 +12,10 @@ dies (killed, crashed) makes every later frame fail with that reason, so the loo
 calibrator.max_consecutive_failures stops the feed as it would for a failing calibrator. The worker
 ignores Ctrl-C, and SIGTERM while it has a calibrator (the loop decides when to stop, and flushes). It is
 spawned, not forked (the loop's process holds SUMO, Embree and rerun threads), without the caller's script
-(a script that runs the loop needs no `if __name__ == "__main__":` guard). Its start (~1 s: imports, compiled kernels) is paid once
-per process: a stage that closes cleanly hands its worker back, idle, and the next stage of this process
-(a stress worker's next cell, a benchmark's next run) makes its calibrator there. An idle worker is a
+(a script that runs the loop needs no `if __name__ == "__main__":` guard). Its start (~1 s: imports,
+compiled kernels) is paid once per process: a stage that closes cleanly hands its worker back, idle, and
+the next stage of this process (a stress worker's next cell, a benchmark's next run) makes its calibrator
+there. An idle worker is a
 daemon: it is stopped when this process exits, and ends by itself when the pipe breaks.
 """
 
@@ -250,6 +251,22 @@ class ProcessStage:
         if handle.outcome is None:  # closed before it was answered
             handle.outcome = Outcome(self._last, 0.0, "the calibrator process was closed", self._in_a_row + 1)
 
+    def _released(self, timeout_s: float = 10.0) -> bool:
+        """Ask the worker to let go of this stage's calibrator and blocks; True once it has (answers to
+        frames still in flight come first and are dropped)."""
+        if self._dead or not self._proc.is_alive() or not self._started:
+            return False
+        try:
+            self._conn.send(("release",))
+            deadline = time.monotonic() + timeout_s
+            while self._conn.poll(max(deadline - time.monotonic(), 0.0)):
+                reply = self._conn.recv()
+                if reply == ("released",):  # the answers to frames in flight before it are Outcomes
+                    return True
+        except (EOFError, BrokenPipeError, ConnectionError, OSError):
+            pass
+        return False
+
     def close(self) -> None:
         """Hand the worker back idle once it has answered every frame sent and let go of the calibrator
         and the shared memory (else stop it), then free the shared memory."""
@@ -268,23 +285,6 @@ class ProcessStage:
                 block.close()
                 block.unlink()
                 self._blocks[i] = None
-
-
-    def _released(self, timeout_s: float = 10.0) -> bool:
-        """Ask the worker to let go of this stage's calibrator and blocks; True once it has (answers to
-        frames still in flight come first and are dropped)."""
-        if self._dead or not self._proc.is_alive() or not self._started:
-            return False
-        try:
-            self._conn.send(("release",))
-            deadline = time.monotonic() + timeout_s
-            while self._conn.poll(max(deadline - time.monotonic(), 0.0)):
-                reply = self._conn.recv()
-                if isinstance(reply, tuple) and reply == ("released",):
-                    return True
-        except (EOFError, BrokenPipeError, ConnectionError, OSError):
-            pass
-        return False
 
 
 def _start_without_main(proc: mp.Process) -> None:
