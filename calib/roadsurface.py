@@ -1,14 +1,23 @@
-"""The surface of the carriageway under the traffic, as a quadratic height field, and its normal at the
+"""The surface of the carriageway under the traffic, as a polynomial height field, and its normal at the
 reference lane's station (the centreline calibrator's Z).
 
 A plane over the road model's window is the road's mean tilt there, not its normal at the station: a
 banking run-in twists the surface (cross slope linear along the road: an s·l term), a crest or a sag bends
-it (s²). So the surface is a height field h(s, l) = a + b s + c l + d s l + e s² over the road plane, in a
-frame (s along the road model's tangent, l across, h along the ground normal) frozen when the surface
+it (s²). So the surface is a height field h(s, l) = a + b s + e s² + f s³ + l q(s) over the road plane, in
+a frame (s along the road model's tangent, l across, h along the ground normal) frozen when the surface
 starts (the estimate moves by fractions of a degree after that, which the terms absorb). No l² term: the
 band under the traffic is a few metres wide, where a cross-section curvature is not measurable and would
 only take up the kerb. Its least-squares normal equations are running sums (bounded state), and the
 normal is the gradient's at the reference point.
+
+The cross slope q(s) = c + d s + g s² + k s³ is a cubic: where a run-off starts or ends in the blind zone
+under the sensor (no ground seen within ~20 m of a 6 m pole's station), it is constant on one side and
+linear on the other, and a line through both sides reads their mean at the station (0.4° off, 11 m into a
+6 % bank's 60 m run-off); a cubic meets both sides' value and slope (a Hermite interpolant: a third to a tenth
+of that error, as the run-off starts 7 m past or 11 m before the station). The section turns about its own
+line, not about the sensor's foot (l = 0), so the grade at l = 0 changes with q too: the s³ term. s², s³ and
+the cubic's terms are kept only where the points show them (|t| > T_ENTER) and where they leave the cross
+slope measurable (`_separable`).
 
 Which points are the carriageway: ground points within the road model's window, inside the lateral band
 the +X traffic occupies; then, once the surface rests on enough points, those within `gate_m` of it (a
@@ -24,13 +33,25 @@ from calib.frame import cross3
 from calib.ground import ransac_plane
 
 _SCALE_M = 50.0  # monomials in units of 50 m: the normal equations stay well conditioned
-T_ENTER = 4.0  # |t| a twist or bend term needs to stay in the surface
+T_ENTER = 4.0  # |t| a twist, bend or cubic term needs to stay in the surface
+_COLS = 8
+_CUBIC = [5, 6, 7]  # the cross slope's s² and s³ terms, and the grade's s³ that comes with them
+# the cubic terms may cost the cross slope this factor in variance: ground 20-30 m before and after the
+# station (an OS1-64 on a 6 m pole) costs 21, ground in one ring 1 m wide (a 12 m pole) 1600
+CUBIC_INFLATION = 30.0
 
 
 def _monomials(s: np.ndarray, l: np.ndarray) -> np.ndarray:
-    """(n, 5) columns 1, s, l, s·l, s² of road-plane coordinates scaled by 1/_SCALE_M."""
+    """(n, 8) columns 1, s, l, s·l, s², l·s², l·s³, s³ of road-plane coordinates scaled by 1/_SCALE_M."""
     u, v = s / _SCALE_M, l / _SCALE_M
-    return np.column_stack([np.ones_like(u), u, v, u * v, u * u])
+    u2 = u * u
+    return np.column_stack([np.ones_like(u), u, v, u * v, u2, v * u2, v * u2 * u, u2 * u])
+
+
+def _gradient_rows(u: float, v: float) -> np.ndarray:
+    """(2, 8) d/ds and d/dl of each column at scaled (u, v), per metre."""
+    return np.array([[0.0, 1.0, 0.0, v, 2.0 * u, 2.0 * u * v, 3.0 * u * u * v, 3.0 * u * u],
+                     [0.0, 0.0, 1.0, u, 0.0, u * u, u ** 3, 0.0]]) / _SCALE_M
 
 
 class RoadSurface:
@@ -47,11 +68,11 @@ class RoadSurface:
 
     def reset(self) -> None:
         self._n = 0
-        self._ata = np.zeros((5, 5))
-        self._atz = np.zeros(5)
+        self._ata = np.zeros((_COLS, _COLS))
+        self._atz = np.zeros(_COLS)
         self._zz = 0.0
         self._coef: np.ndarray | None = None
-        self._cov: np.ndarray | None = None  # (5, 5) the coefficients' covariance (0 off the kept terms)
+        self._cov: np.ndarray | None = None  # (8, 8) the coefficients' covariance (0 off the kept terms)
         self._axes: np.ndarray | None = None  # (3, 3) rows s, l, h of the frozen frame, sensor frame
         self._missed = 0  # frames in a row whose candidates mostly missed the surface
 
@@ -101,11 +122,12 @@ class RoadSurface:
             self._coef, self._cov = self._solve()
 
     def _solve(self) -> tuple[np.ndarray | None, np.ndarray | None]:
-        """(coefficients (5,), their covariance (5, 5)), the kept ones' from the residual variance: the plane
-        terms always; the twist (s·l) and bend (s²) terms only where the points show them
+        """(coefficients (8,), their covariance (8, 8)), the kept ones' from the residual variance: the plane
+        terms always; the twist (s·l), bend (s²) and cubic terms only where the points show them
         (|t| > T_ENTER): ground seen on one side of the station only (a pitched mount) would otherwise
         extrapolate range noise into the normal at the station."""
         terms = [0, 1, 2, 3] + ([4] if self._bend_separable() else [])
+        terms += _CUBIC if self._separable(terms, terms + _CUBIC, CUBIC_INFLATION) else []
         while True:
             M = self._ata[np.ix_(terms, terms)]
             if np.linalg.cond(M) > 1e12:
@@ -116,7 +138,7 @@ class RoadSurface:
             t = np.abs(c) / np.maximum(np.sqrt(np.diag(cov)), 1e-300)
             weak = [(t[i], k) for i, k in enumerate(terms) if k >= 3 and t[i] < T_ENTER]
             if not weak:
-                coef, full = np.zeros(5), np.zeros((5, 5))
+                coef, full = np.zeros(_COLS), np.zeros((_COLS, _COLS))
                 coef[terms] = c
                 full[np.ix_(terms, terms)] = cov
                 return coef, full
@@ -126,13 +148,17 @@ class RoadSurface:
         """Whether the bend term (s²) leaves the cross slope measurable: it may not inflate the cross slope's
         variance more than tenfold (ground seen only near |s| = 23 m from a 12 m pole makes s² a constant
         that trades with the intercept and the cross slope, and the roll follows it)."""
+        return self._separable([0, 1, 2], [0, 1, 2, 4], 10.0)
+
+    def _separable(self, terms: list[int], more: list[int], inflation: float) -> bool:
+        """Whether the columns `more` (a superset of `terms`, whose third is the cross slope l) leave the
+        cross slope measurable: at most `inflation` times its variance with `terms` alone."""
         A = self._ata
-        plane, bent = [0, 1, 2], [0, 1, 2, 4]
-        if np.linalg.cond(A[np.ix_(bent, bent)]) > 1e12:
+        if np.linalg.cond(A[np.ix_(more, more)]) > 1e12:
             return False
-        var_plane = np.linalg.inv(A[np.ix_(plane, plane)])[2, 2]
-        var_bent = np.linalg.inv(A[np.ix_(bent, bent)])[2, 2]
-        return bool(var_bent <= 10.0 * var_plane)
+        var = np.linalg.inv(A[np.ix_(terms, terms)])[2, 2]
+        var_more = np.linalg.inv(A[np.ix_(more, more)])[2, 2]
+        return bool(var_more <= inflation * var)
 
     def normal_sigma_deg(self, p: np.ndarray) -> float:
         """1-sigma of `normal_at(p)`, degrees, p (3,) sensor frame: from the fit's residual variance, both
@@ -140,18 +166,15 @@ class RoadSurface:
         if self._coef is None:
             return 0.0
         u, v = (self._axes[:2] @ p) / _SCALE_M
-        rows = np.array([[0.0, 1.0, 0.0, v, 2.0 * u], [0.0, 0.0, 1.0, u, 0.0]]) / _SCALE_M  # d/ds, d/dl
-        cov = self._cov
-        return float(np.degrees(np.sqrt(max(np.trace(rows @ cov @ rows.T), 0.0))))
+        rows = _gradient_rows(u, v)
+        return float(np.degrees(np.sqrt(max(np.trace(rows @ self._cov @ rows.T), 0.0))))
 
     def normal_at(self, p: np.ndarray) -> np.ndarray | None:
         """(3,) unit upward normal of the surface above the sensor-frame point p (3,), or None before the
         surface is ready."""
         if self._coef is None:
             return None
-        c = self._coef
         u, v = (self._axes[:2] @ p) / _SCALE_M
-        dh_ds = (c[1] + c[3] * v + 2.0 * c[4] * u) / _SCALE_M
-        dh_dl = (c[2] + c[3] * u) / _SCALE_M
+        dh_ds, dh_dl = _gradient_rows(u, v) @ self._coef
         n = self._axes.T @ np.array([-dh_ds, -dh_dl, 1.0])
         return n / np.linalg.norm(n)

@@ -28,6 +28,12 @@ FAMILIES = {  # name: (catalogue scenario, overrides, {calibrator: (final err_de
     "banking_run_in": ("banked_curve", {"duration_s": 30.0, "road.lanes": 2, "road.crossfall_pct": 0.0,
                                         "mount.station_m": 80.0},
                        {"wen2023": (3.81614, -1.78658), "centreline": (0.07303, -0.07109)}),
+    # the same bend's exit, mount 19 m before the bend ends: its run-off starts 11 m before the station, in
+    # the blind zone (constant bank on one side, linear on the other; one twist through both reads 0.36 deg of
+    # roll off, the cubic cross slope 0.06)
+    "banking_run_off": ("banked_curve", {"duration_s": 30.0, "road.lanes": 2, "road.crossfall_pct": 0.0,
+                                         "mount.station_m": 300.0},
+                        {"wen2023": (3.49136, 2.07336), "centreline": (0.14366, -0.08102)}),
     # a T junction whose first fitted vehicles are crossing traffic: the bootstrap must end on the road the
     # sensor stands beside, not the crossing one 90 deg away
     "tee": ("tee", {}, {"wen2023": (33.5827, 33.5827), "centreline": (0.02567, 0.01272)}),
@@ -49,5 +55,5 @@ def test_final_errors_of_both_calibrators_are_pinned(family):
         assert np.isfinite(r["unc_deg"]) and r["unc_deg"] > 0
     # where the paper names its limit (bends, the mount at an S-curve's inflection, vertical curves, a
     # twisting surface) the default holds
-    if family in ("arc", "arc_inside", "s_curve", "crest", "banking_run_in", "tee"):
+    if family in ("arc", "arc_inside", "s_curve", "crest", "banking_run_in", "banking_run_off", "tee"):
         assert result["centreline"]["err_deg"] < 0.5 * result["wen2023"]["err_deg"]

@@ -217,6 +217,61 @@ def test_road_surface_normal_at_the_reference_lane_of_a_twisted_crest_beside_a_v
     assert np.degrees(np.arctan(twist * 7.5)) > 0.05
 
 
+def _runoff_surface(ring_m: tuple[float, float], starts_m: float | None, rng, n=12000):
+    """A carriageway 4..9 m left of a sensor 6 m above it whose cross slope is 6 % (a banked bend) up to
+    starts_m along the road and then runs off at 0.1 %/m (a 60 m run-off of 6 %), turning about the road's
+    line 2 m beyond the carriageway; ground seen only at ring_m[0] <= |s| <= ring_m[1] on both sides (the
+    blind zone under the pole). Returns the points and the cross slope at the station."""
+    def q(s):
+        return -0.06 + (0.0 if starts_m is None else 0.001 * np.maximum(s - starts_m, 0.0))
+
+    s = rng.uniform(ring_m[0], ring_m[1], n) * rng.choice([-1.0, 1.0], n)
+    l = rng.uniform(4.0, 9.0, n)
+    z = -6.0 + q(s) * (l - 11.0)
+    return np.column_stack([s, l, z + rng.normal(0.0, 0.01, n)]), float(q(np.array(0.0)))
+
+
+def _surface_roll_err_deg(pts: np.ndarray, q0: float) -> tuple[float, float]:
+    """The surface's roll error at the reference lane (6 m left, at the station), degrees, and its own
+    1-sigma there."""
+    surface = RoadSurface(seed=0)
+    straight = RoadFit(X, 0.0, 3, 0, 0.0, X, np.array([0.0, 1.0, 0.0]), np.zeros(12), 0.0, 50.0)
+    for chunk in np.array_split(pts, 12):
+        surface.add(chunk, straight, UP, 5.7, (4.0, 9.0), 30.0)  # the band within the plane's 0.3 m
+    p = np.array([0.0, 6.0, -6.0])
+    n = surface.normal_at(p)
+    return float(np.degrees(np.arctan2(n[1], n[2]) - np.arctan(-q0))), surface.normal_sigma_deg(p)
+
+
+@pytest.mark.parametrize("starts_m", [-11.0, 7.0, None])
+def test_road_surface_cross_slope_where_a_runoff_starts_in_the_blind_zone_is_interpolated_smoothly(starts_m):
+    # ground 20-30 m before and after the station (an OS1-64 on a 6 m pole): a run-off starting in the blind
+    # zone leaves the cross slope constant on one side and linear on the other. One twist through both sides
+    # reads their mean at the station; the cubic cross slope meets both sides' value and slope (a Hermite
+    # interpolant between the windows' middles, s = ±25 m): q(0) = (q₋ + q₊)/2 + 50 m (q₋' - q₊')/8
+    rng = np.random.default_rng(7)
+    pts, q0 = _runoff_surface((20.0, 30.0), starts_m, rng)
+    rate = 0.0 if starts_m is None else 0.001
+    q_minus = -0.06 + rate * max(-25.0 - starts_m, 0.0) if starts_m is not None else -0.06
+    q_plus = -0.06 + rate * max(25.0 - starts_m, 0.0) if starts_m is not None else -0.06
+    hermite_err_deg = np.degrees((q_minus + q_plus) / 2 + 50.0 * (0.0 - rate) / 8 - q0)
+    linear_err_deg = np.degrees((q_minus + q_plus) / 2 - q0)
+    err, sigma = _surface_roll_err_deg(pts, q0)
+    # (roll is about X: a cross slope error dq turns the normal by -dq); within two of its own sigmas
+    assert -err == pytest.approx(hermite_err_deg, abs=2.0 * sigma), (err, hermite_err_deg, sigma)
+    if starts_m is not None:
+        assert abs(err) < abs(linear_err_deg) / 3  # 0.04 against 0.40 deg, 0.16 against 0.52 deg
+
+
+def test_road_surface_keeps_a_plane_where_the_ground_is_one_ring():
+    # a 12 m pole sees the ground in one ring (|s| 22.5-23.5 m): s² and the cubic terms are constants
+    # there that would trade with the cross slope; a constant 6 % cross slope is read exactly
+    rng = np.random.default_rng(8)
+    pts, q0 = _runoff_surface((22.5, 23.5), None, rng)
+    err, sigma = _surface_roll_err_deg(pts, q0)
+    assert abs(err) < 3.0 * sigma
+
+
 def test_a_term_across_the_road_enters_only_beside_its_own():
     # drives whose curvature grows with their offset (lanes 3 and 12 m out, 1/600 m at 7.5 m): lbar s² alone
     # explains them best (it entered alone before), but a lane's curvature is the road's changed by its
