@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import math
 import statistics
+import textwrap
 from pathlib import Path
 from typing import Any
 
@@ -101,6 +102,19 @@ def heatmap_axes(plan: Plan) -> tuple[str, str | None, list[str]] | None:
     return x, y, [a for a in varied if a not in (x, y)]
 
 
+def panel_title(axes: list[str], values: tuple[str, ...], width: int) -> str:
+    """A heatmap panel's title: its axes' short names (a dotted key's last part; `calibrator` for
+    `calibrator.name`) and values, wrapped to `width` characters (full keys ran into the next panel's)."""
+    def short(key: str) -> str:
+        parts = key.split(".")
+        return parts[-2] if parts[-1] == "name" and len(parts) > 1 else parts[-1]
+
+    def name(axis: str) -> str:  # an axis of several keys: station_m/offset_m, as its values are written
+        return "/".join(short(k) for k in split_axis(axis))
+
+    return textwrap.fill(", ".join(f"{name(a)}={v}" for a, v in zip(axes, values)), width, break_long_words=False)
+
+
 def write_heatmaps(plan: Plan, stats: list[dict[str, Any]], out_dir: Path) -> list[Path]:
     """heatmap_{x}_vs_{y}.png: median err_deg per cell, log colour scale; grey: no estimate."""
     picked = heatmap_axes(plan)
@@ -134,9 +148,13 @@ def write_heatmaps(plan: Plan, stats: list[dict[str, Any]], out_dir: Path) -> li
     positive = finite[finite > 0]
     vmin = max(float(positive.min()) if positive.size else 1e-3, 1e-4)
     vmax = max(float(finite.max()) if finite.size else 1.0, vmin * 10)
-    ncols = min(len(panels), 3)
+    # each panel as wide as its cells and its y tick labels (about 0.07 inch a character at 7 pt)
+    panel_in = max(0.9 * len(xs), 1.8) + 0.07 * max(map(len, ys))
+    # up to three panels a row within ~16 inches; four as a square, not three and one
+    ncols = max(1, min(len(panels), 3, int(16.0 // panel_in)))
+    ncols = 2 if len(panels) == 4 and ncols >= 2 else ncols
     nrows = math.ceil(len(panels) / ncols)
-    fig, axs = plt.subplots(nrows, ncols, figsize=(0.9 * len(xs) * ncols + 2.5, 0.55 * len(ys) * nrows + 1.8),
+    fig, axs = plt.subplots(nrows, ncols, figsize=(panel_in * ncols + 1.5, 0.55 * len(ys) * nrows + 1.8),
                             squeeze=False, constrained_layout=True)
     cmap = matplotlib.colormaps["viridis"].with_extremes(bad="0.85")
     image = None
@@ -152,7 +170,7 @@ def write_heatmaps(plan: Plan, stats: list[dict[str, Any]], out_dir: Path) -> li
         ax.set_xlabel(x, fontsize=8)
         if y:
             ax.set_ylabel(y, fontsize=8)
-        ax.set_title(", ".join(f"{a}={v}" for a, v in zip(panel_axes, combo)) or plan.name, fontsize=8)
+        ax.set_title(panel_title(panel_axes, combo, width=max(20, int(10 * len(xs)))) or plan.name, fontsize=8)
     for k in range(len(panels), nrows * ncols):
         axs[k // ncols][k % ncols].set_visible(False)
     fig.colorbar(image, ax=axs, label="median final error [deg]", shrink=0.9)
