@@ -125,13 +125,24 @@ class RoadSurface:
         """(coefficients (8,), their covariance (8, 8)), the kept ones' from the residual variance: the plane
         terms always; the twist (s·l), bend (s²) and cubic terms only where the points show them
         (|t| > T_ENTER): ground seen on one side of the station only (a pitched mount) would otherwise
-        extrapolate range noise into the normal at the station."""
-        terms = [0, 1, 2, 3] + ([4] if self._bend_separable() else [])
-        terms += _CUBIC if self._separable(terms, terms + _CUBIC, CUBIC_INFLATION) else []
+        extrapolate range noise into the normal at the station. The cubic only beside a twist: a cross
+        slope that does not change along the road has no run-off to bend (on a crest, thousands of points
+        made its terms 'significant' on the profile's misfit, and the roll moved 0.05°)."""
+        fit = self._fit_terms([0, 1, 2, 3] + ([4] if self._bend_separable() else []))
+        if fit is None:
+            return self._coef, self._cov
+        if 3 in fit[2] and self._separable(fit[2], fit[2] + _CUBIC, CUBIC_INFLATION):
+            fit = self._fit_terms(fit[2] + _CUBIC) or fit
+        return fit[0], fit[1]
+
+    def _fit_terms(self, terms: list[int]) -> tuple[np.ndarray, np.ndarray, list[int]] | None:
+        """(coef (8,), cov (8, 8), kept terms) of the least squares on `terms`, the weak ones (|t| < T_ENTER
+        among the twist, bend and cubic) left out one at a time, the weakest first; None if singular."""
+        terms = list(terms)
         while True:
             M = self._ata[np.ix_(terms, terms)]
             if np.linalg.cond(M) > 1e12:
-                return self._coef, self._cov
+                return None
             c = np.linalg.solve(M, self._atz[terms])
             sse = max(self._zz - 2.0 * c @ self._atz[terms] + c @ M @ c, 0.0)
             cov = np.linalg.inv(M) * sse / max(self._n - len(terms), 1)
@@ -141,7 +152,7 @@ class RoadSurface:
                 coef, full = np.zeros(_COLS), np.zeros((_COLS, _COLS))
                 coef[terms] = c
                 full[np.ix_(terms, terms)] = cov
-                return coef, full
+                return coef, full, terms
             terms.remove(min(weak)[1])
 
     def _bend_separable(self) -> bool:
