@@ -279,14 +279,18 @@ class RoadModel:
         return float(min(a, b)), float(max(a, b))
 
     def _lanes(self, fit: RoadFit) -> np.ndarray | None:
-        """Median offsets of the +X trajectories that share a lane with several others (each from its positions
-        within the fitted window: beyond it the shape is not known), or None."""
+        """Median offsets of the +X trajectories that share a lane with others (each from its positions
+        within the fitted window: beyond it the shape is not known), or None. Three drives make a lane; two
+        do among five or more that all follow the shape (sparse traffic, a low or sparse sensor: an HDL-32E
+        on a 4 m pole fits six vehicles in 30 s, two per lane, and its roll stayed on the RANSAC plane's,
+        0.18° off), where no turning or lane-changing drive can pair up with one by chance."""
         inside = [p[np.abs(p @ fit.x) <= fit.window_m] for p in self.tracks if (p[-1] - p[0]) @ fit.x > 0]
         offs = np.array([float(np.median(fit.offset(p))) for p in inside if p.shape[0] >= 3])
         if not offs.size:
             return None
         near = np.abs(offs[:, None] - offs[None, :]) <= 1.0
-        lanes = offs[near.sum(axis=1) >= max(3, 0.05 * offs.size)]
+        least = 2 if not fit.rejected and offs.size >= 5 else 3
+        lanes = offs[near.sum(axis=1) >= max(least, 0.05 * offs.size)]
         return lanes if lanes.size else None
 
     def reference_offset_m(self, fit: RoadFit, half_width_m: float = 0.9) -> float | None:

@@ -165,6 +165,38 @@ def test_too_few_trajectories_give_no_fit():
     assert model.fit(X, UP) is None
 
 
+def _straight_model(offsets, rng, lane_change_at=None):
+    """A road model of straight drives along +X at `offsets` (their near sides, m left of the sensor), all
+    through the station; lane_change_at: one more drive that moves 3.5 m left at s = 0."""
+    s = np.arange(-60.0, 60.0, 2.5)
+    model = RoadModel()
+    for k, off in enumerate(offsets):
+        model.add(_lane(lambda u: np.zeros_like(u), off, s, rng), 3.0 * k + s / SPEED_MPS)
+    if lane_change_at is not None:
+        p = _lane(lambda u: np.zeros_like(u), lane_change_at, s, rng)
+        p[:, 1] += np.where(s > 0.0, 3.5, 0.0)
+        model.add(p, 3.0 * len(offsets) + s / SPEED_MPS)
+    return model, model.fit(X, UP)
+
+
+def test_the_reference_lane_is_where_drives_share_the_nearest_lane():
+    # the reference lane's centre lies half a car's width (0.9 m) beyond its drives' near side, 5 m out;
+    # drivers keep their own line within 0.15 m (`_lane`): the nearest of a lane's drives sets it, within 3 sigma
+    rng = np.random.default_rng(5)
+    model, fit = _straight_model([5.0, 8.5, 5.0, 12.0, 5.0], rng)  # three in the nearest lane
+    assert model.reference_offset_m(fit) == pytest.approx(5.9, abs=0.45)
+    # two in it among five drives that all follow the shape (sparse traffic): that lane too
+    model, fit = _straight_model([5.0, 8.5, 12.0, 5.0, 15.5], rng)
+    assert fit.rejected == 0
+    assert model.reference_offset_m(fit) == pytest.approx(5.9, abs=0.45)
+    # two among four, or beside a drive the shape left out (a lane change): no lane yet
+    model, fit = _straight_model([5.0, 8.5, 12.0, 5.0], rng)
+    assert model.reference_offset_m(fit) is None
+    model, fit = _straight_model([5.0, 8.5, 12.0, 5.0, 15.5], rng, lane_change_at=8.5)
+    assert fit.rejected == 1
+    assert model.reference_offset_m(fit) is None
+
+
 def test_bounded_state():
     model = RoadModel(max_tracks=10, points_per_track=8)
     rng = np.random.default_rng(5)
