@@ -128,11 +128,12 @@ class RoadSurface:
         extrapolate range noise into the normal at the station. The cubic only beside a twist: a cross
         slope that does not change along the road has no run-off to bend (on a crest, thousands of points
         made its terms 'significant' on the profile's misfit, and the roll moved 0.05°)."""
-        fit = self._fit_terms([0, 1, 2, 3] + ([4] if self._bend_separable() else []))
+        terms = [0, 1, 2, 3] + ([4] if self._bend_separable() else [])
+        fit = self._fit_terms(terms)
         if fit is None:
             return self._coef, self._cov
-        if 3 in fit[2] and self._separable(fit[2], fit[2] + _CUBIC, CUBIC_INFLATION):
-            fit = self._fit_terms(fit[2] + _CUBIC) or fit
+        if 3 in fit[2] and self._separable(terms, terms + _CUBIC, CUBIC_INFLATION):
+            fit = self._fit_terms(terms + _CUBIC) or fit  # every term judged again beside the cubic's
         return fit[0], fit[1]
 
     def _fit_terms(self, terms: list[int]) -> tuple[np.ndarray, np.ndarray, list[int]] | None:
