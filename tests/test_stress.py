@@ -20,6 +20,7 @@ from sim.stress.plan import expand_range, load_plan
 from sim.stress.runner import jobs, tasks
 from tools.cli import find_scenario, main
 from tools.stress import find_plan, plans_dir
+from tools.stress_report import panel_title
 
 SMOKE = plans_dir() / "smoke.toml"
 TINY_SET = """
@@ -300,3 +301,10 @@ def test_a_plan_needs_a_name_and_a_base(tmp_path):
     path.write_text('name = "p"\n')
     with pytest.raises(ScenarioError, match="missing required key 'base'"):
         load_plan(path)
+
+
+def test_heatmap_panel_titles_use_short_key_names_and_wrap():
+    # full dotted keys ran into the next panel's title; a calibrator keeps its key's group name
+    title = panel_title(["mount.station_m, mount.offset_m", "calibrator.name"], ("137.0/6.0", "centreline"), 30)
+    assert title == "station_m/offset_m=137.0/6.0,\ncalibrator=centreline"
+    assert all(len(line) <= 30 for line in title.splitlines())

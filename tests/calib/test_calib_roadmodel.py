@@ -296,8 +296,9 @@ def test_road_surface_cross_slope_where_a_runoff_starts_in_the_blind_zone_is_int
 
 
 def test_road_surface_keeps_a_plane_where_the_ground_is_one_ring():
-    # a 12 m pole sees the ground in one ring (|s| 22.5-23.5 m): s² and the cubic terms are constants
-    # there that would trade with the cross slope; a constant 6 % cross slope is read exactly
+    # a 12 m pole sees the ground in one ring (|s| 22.5-23.5 m), where s² and the cubic terms are near
+    # constants that trade with the cross slope: a constant 6 % cross slope is read within 3 sigma, no term
+    # entering on the ring's noise
     rng = np.random.default_rng(8)
     pts, q0 = _runoff_surface((22.5, 23.5), None, rng)
     err, sigma = _surface_roll_err_deg(pts, q0)
