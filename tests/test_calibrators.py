@@ -29,8 +29,8 @@ FAMILIES = {  # name: (catalogue scenario, overrides, {calibrator: (final err_de
                                         "mount.station_m": 80.0},
                        {"wen2023": (3.81614, -1.78658), "centreline": (0.07303, -0.07109)}),
     # the same bend's exit, mount 19 m before the bend ends: its run-off starts 11 m before the station, in
-    # the blind zone (constant bank on one side, linear on the other; one twist through both reads 0.36 deg of
-    # roll off, the cubic cross slope 0.06)
+    # the blind zone (constant bank on one side, linear on the other; one twist through both left the tilt
+    # 0.37 deg off, the cubic cross slope 0.12: the final error less its yaw part)
     "banking_run_off": ("banked_curve", {"duration_s": 30.0, "road.lanes": 2, "road.crossfall_pct": 0.0,
                                          "mount.station_m": 300.0},
                         {"wen2023": (3.49136, 2.07336), "centreline": (0.14366, -0.08102)}),

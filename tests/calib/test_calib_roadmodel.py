@@ -253,14 +253,14 @@ def _runoff_surface(ring_m: tuple[float, float], starts_m: float | None, rng, n=
     """A carriageway 4..9 m left of a sensor 6 m above it whose cross slope is 6 % (a banked bend) up to
     starts_m along the road and then runs off at 0.1 %/m (a 60 m run-off of 6 %), turning about the road's
     line 2 m beyond the carriageway; ground seen only at ring_m[0] <= |s| <= ring_m[1] on both sides (the
-    blind zone under the pole). Returns the points and the cross slope at the station."""
+    blind zone under the pole). Returns the points and the cross slope q(s) (a function of s, m)."""
     def q(s):
         return -0.06 + (0.0 if starts_m is None else 0.001 * np.maximum(s - starts_m, 0.0))
 
     s = rng.uniform(ring_m[0], ring_m[1], n) * rng.choice([-1.0, 1.0], n)
     l = rng.uniform(4.0, 9.0, n)
     z = -6.0 + q(s) * (l - 11.0)
-    return np.column_stack([s, l, z + rng.normal(0.0, 0.01, n)]), float(q(np.array(0.0)))
+    return np.column_stack([s, l, z + rng.normal(0.0, 0.01, n)]), q
 
 
 def _surface_roll_err_deg(pts: np.ndarray, q0: float) -> tuple[float, float]:
@@ -282,11 +282,10 @@ def test_road_surface_cross_slope_where_a_runoff_starts_in_the_blind_zone_is_int
     # reads their mean at the station; the cubic cross slope meets both sides' value and slope (a Hermite
     # interpolant between the windows' middles, s = ±25 m): q(0) = (q₋ + q₊)/2 + 50 m (q₋' - q₊')/8
     rng = np.random.default_rng(7)
-    pts, q0 = _runoff_surface((20.0, 30.0), starts_m, rng)
-    rate = 0.0 if starts_m is None else 0.001
-    q_minus = -0.06 + rate * max(-25.0 - starts_m, 0.0) if starts_m is not None else -0.06
-    q_plus = -0.06 + rate * max(25.0 - starts_m, 0.0) if starts_m is not None else -0.06
-    hermite_err_deg = np.degrees((q_minus + q_plus) / 2 + 50.0 * (0.0 - rate) / 8 - q0)
+    pts, q = _runoff_surface((20.0, 30.0), starts_m, rng)
+    q0, q_minus, q_plus = (float(q(np.array(s))) for s in (0.0, -25.0, 25.0))
+    slope_minus, slope_plus = (float(q(np.array(s + 0.5)) - q(np.array(s - 0.5))) for s in (-25.0, 25.0))
+    hermite_err_deg = np.degrees((q_minus + q_plus) / 2 + 50.0 * (slope_minus - slope_plus) / 8 - q0)
     linear_err_deg = np.degrees((q_minus + q_plus) / 2 - q0)
     err, sigma = _surface_roll_err_deg(pts, q0)
     # (roll is about X: a cross slope error dq turns the normal by -dq); within two of its own sigmas
@@ -300,8 +299,8 @@ def test_road_surface_keeps_a_plane_where_the_ground_is_one_ring():
     # constants that trade with the cross slope: a constant 6 % cross slope is read within 3 sigma, no term
     # entering on the ring's noise
     rng = np.random.default_rng(8)
-    pts, q0 = _runoff_surface((22.5, 23.5), None, rng)
-    err, sigma = _surface_roll_err_deg(pts, q0)
+    pts, q = _runoff_surface((22.5, 23.5), None, rng)
+    err, sigma = _surface_roll_err_deg(pts, float(q(np.array(0.0))))
     assert abs(err) < 3.0 * sigma
 
 
