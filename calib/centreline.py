@@ -20,7 +20,7 @@ import numpy as np
 
 from calib.api import Estimate, Scan
 from calib.directions import DirectionStats, angle_deg, track_direction
-from calib.frame import euler_rpy_deg, road_frame
+from calib.frame import cross3, euler_rpy_deg, road_frame
 from calib.frontend import Frontend
 from calib.params import CentrelineParams
 from calib.roadmodel import RoadModel
@@ -31,6 +31,7 @@ SPREAD_GROWTH = 0.25  # the tangent spread is measured again when the fit's traj
 SPREAD_EVERY_S = 10.0  # [s] or this long after it was last measured
 FIT_GROWTH = 0.05  # the road model is refitted once this fraction of its trajectories (at least one) is new
 MOVEMENT_DEG = 10.0  # [deg] straight drives this close in direction are one movement (bootstrap)
+PATH_POINTS = 16  # positions kept per straight drive, for the model's prediction of its line (_disagreement_deg)
 SURFACE_WINDOW_M = 30.0  # [m] along the road: the surface is a local model of the station's neighbourhood
 
 
@@ -47,13 +48,16 @@ class Centreline:
         p = self.params
         self._front = Frontend(p)
         self._dirs = DirectionStats(p.min_vehicles, p.dir_gate_deg)
-        self._straight: deque = deque(maxlen=self._dirs.keep_last)  # per entry of _dirs.recent: (straight, distance m)
+        # per entry of _dirs.recent: (straight, distance m, path): a straight drive's line distance from the
+        # sensor's foot in the road plane, and its positions (thinned; None for a bend's circle tangent)
+        self._straight: deque = deque(maxlen=self._dirs.keep_last)
         self._road = RoadModel(p.road_max_tracks, window_m=p.road_window_m, reject_m=p.road_reject_m,
                                min_gen_tracks=p.road_min_gen_tracks)
         self._fit = None
         self._lane_m: float | None = None  # lateral offset of the reference lane's centre from the fit, m
         self._band: tuple[float, float] | None = None  # the road surface's lateral band (RoadModel.surface_band)
         self._spread = (0.0, 0.0)  # the road model's tangent spread (RoadModel.tangent_spread_deg), degrees
+        self._disagree = (None, 0.0)  # (key, degrees) of _disagreement_deg
         self._spread_at = (-np.inf, 0)  # (scan stamp s, fitted trajectories) when it was measured
         self._unfitted = 0  # trajectories the road model took since its last fit
         self._fitted = 0
@@ -189,10 +193,12 @@ class Centreline:
         else:
             return added  # neither (a lane change): its direction is not the road's
         self._dirs.add(vd, trk.gen, normal, direction)
-        # (a straight drive, its line's distance from the sensor's foot in the road plane)
         along = trk.positions - np.outer(trk.positions @ normal, normal)
-        self._straight.append((direction is vd.direction, float(np.median(np.linalg.norm(
-            along - np.outer(along @ vd.direction, vd.direction), axis=1)))))
+        line = direction is vd.direction
+        path = trk.positions[np.unique(np.linspace(0, len(trk.positions) - 1, PATH_POINTS).round().astype(int))
+                             ] if line else None
+        self._straight.append((line, float(np.median(np.linalg.norm(
+            along - np.outer(along @ vd.direction, vd.direction), axis=1))), path))
         if direction is vd.direction and not self._trusted() and self._adopt_main_movement():
             return False
         # a run of same-sign residuals beyond bump_dir_deg: the sensor turned about the road normal. Only
@@ -202,7 +208,7 @@ class Centreline:
         if self._dirs.count >= p.min_vehicles:
             last = list(self._dirs.recent)[-p.bump_window:]
             straight = list(self._straight)[-len(last):]
-            res = np.array([e[2] if e[2] is not None and ok else 0.0 for e, (ok, _) in zip(last, straight)])
+            res = np.array([e[2] if e[2] is not None and ok else 0.0 for e, (ok, *_) in zip(last, straight)])
             for sign in (1.0, -1.0):
                 voting = [k for k, r in enumerate(res) if p.bump_dir_deg < sign * r <= p.bump_max_deg]
                 votes = [last[k] for k in voting]
@@ -222,11 +228,11 @@ class Centreline:
         mounted beside; at a junction the first vehicles may all be crossing traffic, farther out) are
         another movement than the current X, start again from that movement (directions folded: both
         senses of one road count together). True if it did."""
-        kept = [(e, dist) for e, (ok, dist) in zip(self._dirs.recent, self._straight) if ok]
+        kept = [(e, st) for e, st in zip(self._dirs.recent, self._straight) if st[0]]
         if len(kept) < 3:
             return False
         d = np.array([e[0] for e, _ in kept])
-        dist = np.array([dist for _, dist in kept])
+        dist = np.array([st[1] for _, st in kept])
         alike = np.abs(d @ d.T) >= np.cos(np.radians(MOVEMENT_DEG))
         movement = alike.sum(axis=1) >= 2  # a drive another one agrees with, not a stray
         x = self._x()
@@ -235,11 +241,46 @@ class Centreline:
         nearest = int(np.flatnonzero(movement)[np.argmin(dist[movement])])
         if abs(d[nearest] @ x) >= np.cos(np.radians(MOVEMENT_DEG)):
             return False
-        chosen = [(e, dist) for (e, dist), a in zip(kept, alike[nearest]) if a]
+        chosen = [(e, st) for (e, st), a in zip(kept, alike[nearest]) if a]
         self._restart()
         self._dirs.reseed([e for e, _ in chosen])
-        self._straight.extend([(True, dist) for _, dist in chosen])
+        self._straight.extend([st for _, st in chosen])
         return True
+
+    def _disagreement_deg(self, normal: np.ndarray) -> float:
+        """How far the vehicles' own directions are from what the road model says they should be, degrees:
+        the weighted mean of the signed angles (about the road normal) between each recent direction of the
+        statistics and the model's prediction of it: the line through the model's shape over that drive's
+        positions for a straight drive (a drive across a bend's exit is the chord of its curve, not the
+        station's tangent), the tangent at the station for a bend's circle tangent. Cached per fit and
+        direction count."""
+        key = (self._fit, self._dirs.fitted, self._dirs.outliers)  # (the fit itself: an id could be reused)
+        old = self._disagree[0]
+        if old is not None and old[0] is key[0] and old[1:] == key[1:]:
+            return self._disagree[1]
+        f = self._fit
+        gen = self._dirs.selected_generation()
+        num = den = 0.0
+        for e, (_, _, path) in zip(self._dirs.recent, self._straight):
+            d, w, _, g, accepted = e
+            if not accepted or g < gen:
+                continue
+            if path is None:
+                pred = f.tangent
+            else:
+                s = np.clip(path @ f.x, -f.window_m, f.window_m)
+                model_l = path @ f.y - f.offset(path)  # the model's lateral position at each s
+                ds = s - s.mean()
+                if ds @ ds <= 0.0:
+                    continue
+                pred = f.x + float(ds @ (model_l - model_l.mean()) / (ds @ ds)) * f.y
+                pred /= np.linalg.norm(pred)
+            pred = pred if pred @ d >= 0 else -pred
+            num += w * float(np.arctan2(cross3(pred, d) @ normal, pred @ d))
+            den += w
+        out = float(np.degrees(abs(num / den))) if den > 0 else 0.0
+        self._disagree = (key, out)
+        return out
 
     def _uncertainty_deg(self, normal: np.ndarray, on_surface: bool) -> float:
         """The error bound of the estimate, degrees: the in-plane (yaw) and tilt parts added in quadrature,
@@ -248,11 +289,11 @@ class Centreline:
 
         X: the road model's own standard error and misfit, how far its tangent turns when the window is
         scaled or a fifth of the trajectories is left out (RoadModel.tangent_spread_deg: the blind zone on a
-        bend's entry or exit, few or influential vehicles), and its disagreement with the per-vehicle
-        direction statistics (an independent estimate of the same direction: a model locked onto the wrong
-        shape disagrees with the vehicles' own lines; where that disagreement is more than three times what
-        both their errors explain, the bound is all of it plus two of the statistics' standard errors);
-        before a road model, the statistics' standard error.
+        bend's entry or exit, few or influential vehicles), and how far the vehicles' own directions are
+        from the model's prediction of them (`_disagreement_deg`: independent evidence, since a model locked
+        onto the wrong shape mispredicts the vehicles' own lines; where that disagreement is more than three
+        times what both their errors explain, the bound is all of it plus two of the statistics' standard
+        errors); before a road model, the statistics' standard error.
         Z: the surface's standard error at the reference lane; where the RANSAC plane lies within three
         standard errors of the surface either could be the road's, so their difference counts too. A plane
         alone pins its normal no better than its inlier band over the distance it is fitted to."""
@@ -261,9 +302,7 @@ class Centreline:
         if self._fit is None:
             yaw_deg = self._dirs.spread_deg()
         else:
-            x_dirs = self._dirs.mean()
-            t = self._fit.tangent
-            disagree_deg = 0.0 if x_dirs is None else angle_deg(x_dirs, t if x_dirs @ t >= 0 else -t)
+            disagree_deg = self._disagreement_deg(normal)
             own_deg = float(np.sqrt(self._fit.sigma_deg() ** 2 + self._spread[0] ** 2 + self._spread[1] ** 2))
             yaw_deg = float(np.hypot(own_deg, disagree_deg))
             dirs_se_deg = self._dirs.spread_deg()

@@ -212,6 +212,10 @@ class DirectionStats:
         g = self.generation
         return slice(max(g, 0), None) if self._n[max(g, 0):].sum() >= self.min_vehicles else slice(0, None)
 
+    def selected_generation(self) -> int:
+        """The lowest generation in the current mean (entries of `recent` with an older one are not)."""
+        return self._sel().start or 0
+
     @property
     def count(self) -> int:
         """Vehicles in the current mean."""

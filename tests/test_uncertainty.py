@@ -5,6 +5,7 @@ seed, same scans); the bounds asserted are the physics of each case, not the mea
 from __future__ import annotations
 
 import dataclasses
+import math
 
 from calib_sim import shared_run
 
@@ -15,14 +16,19 @@ from tools.cli import catalogue_dir, find_scenario
 ISSUE_TARGET_DEG = 0.05  # the accuracy issue 8 asks of every cell
 
 
-def _curves_cell(kind: str, radius_m: float, station_m: float, offset_m: float):
-    """The centreline cell of the shipped curves plan (scenarios/stress/curves.toml) with these values, at the
-    plan's seed."""
-    plan = load_plan(catalogue_dir() / "stress" / "curves.toml", find_base=find_scenario)
-    want = {"road.kind": kind, "road.radius_m": radius_m, "mount.station_m": station_m, "mount.offset_m": offset_m,
-            "calibrator.name": "centreline"}
+def _plan_cell(plan_name: str, want: dict, seed_index: int = 0):
+    """The centreline cell of a shipped plan (scenarios/stress/<plan_name>.toml) with the values `want`, at
+    the plan's seed_index-th seed."""
+    plan = load_plan(catalogue_dir() / "stress" / f"{plan_name}.toml", find_base=find_scenario)
+    want = {**want, "calibrator.name": "centreline"}
     (cell,) = [c for c in expand(plan) if all(c.values.get(k) == v for k, v in want.items())]
-    return dataclasses.replace(cell.scenario, seed=plan.seeds[0])
+    return dataclasses.replace(cell.scenario, seed=plan.seeds[seed_index])
+
+
+def _curves_cell(kind: str, radius_m: float, station_m: float, offset_m: float):
+    """The centreline cell of the shipped curves plan with these values, at the plan's seed."""
+    return _plan_cell("curves", {"road.kind": kind, "road.radius_m": radius_m, "mount.station_m": station_m,
+                                 "mount.offset_m": offset_m})
 
 
 def test_a_gross_failure_on_a_tight_bend_reports_a_large_bound():
@@ -39,3 +45,15 @@ def test_a_good_fit_on_a_gentle_bend_reports_a_bound_near_its_error():
     r = shared_run(_curves_cell("arc", 400.0, 120.0, 6.0), ("centreline",))["centreline"]
     assert r["ready"] and r["err_deg"] < ISSUE_TARGET_DEG
     assert r["err_deg"] <= r["unc_deg"] <= 0.3
+
+
+def test_drives_across_a_bend_exit_are_judged_against_the_models_own_chord_of_them():
+    # the crossfall plan's flat 300 m bend, the mount 19 m before it ends: the vehicles' straight lines are
+    # chords of the bend's end and the exit straight, which turns 19 m / 300 m = 3.6 deg from the station's
+    # tangent. The bound compares them with the road model's own line over each drive, so a right model is
+    # not charged those degrees (it was: 3.6 deg on a 0.1 deg error)
+    exit_turn_deg = math.degrees(19.0 / 300.0)
+    sc = _plan_cell("crossfall", {"road.crossfall_pct": 0.0, "road.superelevation_pct": 0.0,
+                                  "road.bidirectional": False, "mount.station_m": 300.0}, seed_index=1)
+    r = shared_run(sc, ("centreline",))["centreline"]
+    assert r["ready"] and r["err_deg"] <= r["unc_deg"] < 0.25 * exit_turn_deg
