@@ -332,12 +332,13 @@ class RoadModel:
     def tangent_spread_deg(self, fit: RoadFit, normal: np.ndarray, windows: tuple[float, ...] = (0.8, 1.4),
                            folds: int = 5) -> tuple[float, float]:
         """How far the station's tangent moves with what the model is given, degrees, in the road plane:
-        (model, jackknife). model: the largest turn of the tangent when the window is scaled by `windows`
-        (a shape the basis does not hold, a bend's entry or exit, makes the extrapolation across the blind
-        zone depend on how far the fit reaches); jackknife: the delete-a-group standard error over `folds`
-        deterministic folds of the kept trajectories (few or influential trajectories). 0.0 where a refit
-        has fewer than 3 trajectories. Each refit is one iteration anchored at the fit's own tangent (it has
-        converged there: a re-anchoring would move it by less than the spreads measured)."""
+        (model, jackknife). model: half the range of the tangents of this fit and its refits with the window
+        scaled by `windows`, as for a jump's place (a shape the basis does not hold, a bend's entry or exit,
+        makes the extrapolation across the blind zone depend on how far the fit reaches); jackknife: the
+        delete-a-group standard error over `folds` deterministic folds of the kept trajectories (few or
+        influential trajectories). 0.0 where a refit has fewer than 3 trajectories. Each refit is one
+        iteration anchored at the fit's own tangent (it has converged there: a re-anchoring would move it by
+        less than the spreads measured)."""
         def turn_deg(other: RoadFit | None) -> float | None:
             if other is None:
                 return None
@@ -346,7 +347,8 @@ class RoadModel:
 
         model = [turn_deg(self.fit(fit.tangent, normal, 1, window_m=self.window_m * k)) for k in windows]
         jack = [turn_deg(self.fit(fit.tangent, normal, 1, leave_out=(fold, folds))) for fold in range(folds)]
-        model_deg = max((abs(t) for t in model if t is not None), default=0.0)
+        # half the range of the tangents over the windows (this fit's among them), as for a jump's place
+        model_deg = 0.5 * float(np.ptp([0.0] + [t for t in model if t is not None]))
         j = np.array([t for t in jack if t is not None])
         jack_deg = float(np.sqrt((j.size - 1) / j.size * np.sum((j - j.mean()) ** 2))) if j.size >= 2 else 0.0
         return model_deg, jack_deg
