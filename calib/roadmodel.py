@@ -418,7 +418,9 @@ class RoadModel:
         one is significant (|t| > t_enter, cluster-robust): a straight road keeps the line's variance, and
         data seen on one side of the station only cannot support a shape that would swing the tangent.
         The first curvature jump to enter is put in its place s0 at once (it lies in the blind zone as often
-        as not: the headings on both sides fix it), and terms that are no longer significant then leave."""
+        as not: the headings on both sides fix it), and terms that are no longer significant then leave.
+        Last, a cubic gives way to a sign change of the curvature placed in the data's gap around the
+        station where that fits better for its terms (an inflection the blind zone hides)."""
         if len(tracks) < 3:
             return None
         lbars = np.array([_lane_offset(s, l) for s, l in tracks])
@@ -567,6 +569,21 @@ class RoadModel:
                     break
                 s0, best, s0_spread = 0.0, res, 0.0
             cols = trial
+        # an inflection in the gap of data around the station: a cubic (curvature through zero at the
+        # station, with or without a jump beside it) and a curvature that changes sign at s0 both bend the
+        # two sides oppositely, and no position there tells them apart; the cubic may enter first, the
+        # jump being judged at s0 = 0 before it is placed. The sign change placed in the gap replaces them
+        # where it fits better by more than four per-trajectory variances (as the place is judged)
+        if 5 in cols and 3 not in cols:
+            trial = [c for c in cols if c != 5 and c not in _KINK] + [3]
+            found = place(trial)
+            def params(c: list[int]) -> int:  # its terms, and the jump's place where one is in
+                return len(c) + any(k in c for k in _KINK)
+
+            if (found is not None and abs(found[0]) < np.min(np.abs(S)) and (found[1][2] @ found[1][2])
+                    * (1.0 + 4.0 / n) ** (params(trial) - params(cols)) < best[2] @ best[2]):
+                s0, best, s0_spread = found
+                cols = trial
         coef_s, cov, r = best
         coef = np.zeros(Phi.shape[1])
         coef[cols] = coef_s / scale[cols]

@@ -86,6 +86,22 @@ def test_s_curve_inflection_off_the_station_is_found_in_the_blind_zone():
     assert err < 0.15  # well within the 0.69 deg a jump fixed at the station would miss by
 
 
+@pytest.mark.parametrize("seed", [1, 3, 5])
+def test_an_inflection_in_the_blind_zone_is_not_taken_for_a_cubic(seed):
+    # curvature +1/400 before s0 = 1.5 m, -1/400 after, 10 drives, nothing seen within 18 m: a cubic
+    # (curvature through zero at the station) entered before the jump could be placed, a curvature
+    # jump beside it took up the rest, and the tangent ended 2.1 deg off on these seeds. The sign change
+    # placed in the gap fits better with fewer terms; the heading at the station is 0 by construction, and
+    # the jump's place (±0.25 m of 1.5 m over 400 m: 0.04 deg) and the drivers' wander leave < 0.15 deg
+    rng = np.random.default_rng(seed)
+    model = RoadModel()
+    s0, R = 1.5, 400.0
+    _fill(model, lambda s: (np.minimum(s, s0) - np.maximum(s - s0, 0.0)) / R, rng, n=10, blind_m=18.0)
+    fit = model.fit(_rotz(1.0) @ X, UP)
+    assert 3 in fit.columns and 5 not in fit.columns  # the sign change, not the cubic
+    assert abs(np.degrees(np.arctan2(fit.tangent[1], fit.tangent[0]))) < 0.15
+
+
 @pytest.mark.parametrize("exit_", [False, True])
 def test_a_bend_entry_or_exit_in_the_blind_zone_keeps_the_straight_side_straight(exit_):
     # straight until s0 = 4 m past the station, then 1/400 m (an entry), or the mirror image (an exit), with
