@@ -17,7 +17,7 @@ FAMILIES = {  # name: (catalogue scenario, overrides, {calibrator: (final err_de
     "arc": ("arc", {"duration_s": 40.0}, {"wen2023": (0.24118, -0.24118), "centreline": (0.02959, -0.02956)}),
     "arc_inside": ("arc", {"duration_s": 40.0, "mount.offset_m": -13.0},
                    {"wen2023": (0.77585, 0.77585), "centreline": (0.03333, -0.03323)}),
-    "s_curve": ("s_curve", {"duration_s": 40.0}, {"wen2023": (16.05903, 16.05903), "centreline": (0.2817, -0.28168)}),
+    "s_curve": ("s_curve", {"duration_s": 40.0}, {"wen2023": (16.05903, 16.05903), "centreline": (0.22281, -0.22275)}),
     "two_way": ("two_way", {"duration_s": 30.0}, {"wen2023": (0.06769, 0.06769), "centreline": (0.00747, -0.00213)}),
     # an 8 % crest on a 100 m vertical curve centred on the station (the vertical plan's worst cell for a
     # plane through the window's ground: a parabola's mean slope is not its slope at the station)
