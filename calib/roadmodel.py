@@ -573,15 +573,14 @@ class RoadModel:
         # station, with or without a jump beside it) and a curvature that changes sign at s0 both bend the
         # two sides oppositely, and no position there tells them apart; the cubic may enter first, the
         # jump being judged at s0 = 0 before it is placed. The sign change placed in the gap replaces them
-        # where it fits better by more than four per-trajectory variances (as the place is judged)
+        # where its SSE is lower, four per-trajectory variances charged per parameter it adds (as the
+        # place is judged; the jump's place is one)
         if 5 in cols and 3 not in cols:
             trial = [c for c in cols if c != 5 and c not in _KINK] + [3]
+            added = len(trial) + 1 - len(cols) - any(c in _KINK for c in cols)
             found = place(trial)
-            def params(c: list[int]) -> int:  # its terms, and the jump's place where one is in
-                return len(c) + any(k in c for k in _KINK)
-
-            if (found is not None and abs(found[0]) < np.min(np.abs(S)) and (found[1][2] @ found[1][2])
-                    * (1.0 + 4.0 / n) ** (params(trial) - params(cols)) < best[2] @ best[2]):
+            if (found is not None and abs(found[0]) < np.min(np.abs(S))
+                    and (found[1][2] @ found[1][2]) * (1.0 + 4.0 / n) ** added < best[2] @ best[2]):
                 s0, best, s0_spread = found
                 cols = trial
         coef_s, cov, r = best
