@@ -199,7 +199,7 @@ class Centreline:
                              ] if line else None
         self._straight.append((line, float(np.median(np.linalg.norm(
             along - np.outer(along @ vd.direction, vd.direction), axis=1))), path))
-        if direction is vd.direction and not self._trusted() and self._adopt_main_movement():
+        if line and not self._trusted() and self._adopt_main_movement():
             return False
         # a run of same-sign residuals beyond bump_dir_deg: the sensor turned about the road normal. Only
         # straight drives vote: the chords and circle tangents of curved tracks on a bend's entry or exit
