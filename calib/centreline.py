@@ -32,6 +32,7 @@ SPREAD_EVERY_S = 10.0  # [s] or this long after it was last measured
 FIT_GROWTH = 0.05  # the road model is refitted once this fraction of its trajectories (at least one) is new
 MOVEMENT_DEG = 10.0  # [deg] straight drives this close in direction are one movement (bootstrap)
 PATH_POINTS = 16  # positions kept per straight drive, for the model's prediction of its line (_disagreement_deg)
+STRAIGHT_MAX_CURVED = 0.2  # share of recent tracks that may curve (lane changes) on a straight road
 SURFACE_WINDOW_M = 30.0  # [m] along the road: the surface is a local model of the station's neighbourhood
 
 
@@ -128,7 +129,11 @@ class Centreline:
     def update(self, scan: Scan) -> Estimate:
         """One frame in, the current estimate out."""
         heading = self._fit.heading if self._trusted() and self.params.own_heading else None
-        fr = self._front.step(scan, self._x(), self._dirs.next_generation(), heading)
+        # a straight-line model, and straight drives but for lane changes: every vehicle runs along X, and
+        # the tracked near side's band may narrow (on a bend a vehicle turned against X shows its corner)
+        straight = (self._fit is not None and self._fit.columns == (0,) and len(self._bends) >= 3
+                    and np.count_nonzero(self._bends) <= STRAIGHT_MAX_CURVED * len(self._bends))
+        fr = self._front.step(scan, self._x(), self._dirs.next_generation(), heading, straight)
         events = list(fr.events)
         if fr.ground_jumped:
             events.append(MOUNT_CHANGE)

@@ -171,6 +171,7 @@ def describe_clusters(
     n_rings: int = 0,
     side_band_m: float = 0.0,
     heading=None,
+    straight: bool = False,
 ) -> Detections:
     """One tracked point per cluster that looks like a vehicle.
 
@@ -182,6 +183,8 @@ def describe_clusters(
     extreme one (0: the extreme itself).
     heading : optional callable, (m, 3) positions → (m, 3) unit in-plane travel directions there (the
     road model's tangent); without it every cluster is measured across u.
+    straight : the road is straight (every vehicle's side runs along u): the band shrinks with the share of
+    range noise that goes across the road.
     """
     order = _by_label(labels)  # the points with a label, by label (stable)
     if order.size == 0:
@@ -218,7 +221,15 @@ def describe_clusters(
         sign = np.where(np.einsum("ij,ij->i", centroid, wc) >= 0.0, 1.0, -1.0)
         along, q = _along_and_q(p, np.ascontiguousarray(uc), wc, sign, seg)
         along = np.add.reduceat(along, starts) / counts
-        q_lo, q_hi = _band_middle(q, starts, side_band_m)
+        band = np.full(starts.size, side_band_m)
+        if straight:
+            # every vehicle runs along u: the band need only hold the range noise's share across the road,
+            # |w · ray|. Far away the ray grazes the side, its noise hardly moves q, and the full band takes
+            # in the rear (or front) face, whose points spread evenly over it and pull the median inwards
+            # (+12 mm at 75 m on paper_table)
+            across = np.abs(np.einsum("ij,ij->i", centroid, wc)) / np.linalg.norm(centroid, axis=1)
+            band *= across
+        q_lo, q_hi = _band_middle(q, starts, band)
         lat_side = sign * 0.5 * (q_lo + q_hi)
         near_side = -d * normal + along[:, None] * uc + lat_side[:, None] * wc
     if rg is None or n_rings < 2:
@@ -306,13 +317,13 @@ def _dot3(a0, a1, a2, b0, b1, b2):
 @njit(cache=True, nogil=True)
 def _band_middle(q, starts, band_m):
     """Per segment [starts[k], starts[k+1]) of q: the two middle values (equal for an odd count) of the
-    values within band_m of the segment's minimum (q <= min + band_m), i.e. the median's two halves."""
+    values within band_m[k] of the segment's minimum (q <= min + band_m), i.e. the median's two halves."""
     m = starts.size
     q_lo = np.empty(m)
     q_hi = np.empty(m)
     for k in range(m):
         seg = q[starts[k]:starts[k + 1] if k + 1 < m else q.size]
-        near = np.sort(seg[seg <= seg.min() + band_m])
+        near = np.sort(seg[seg <= seg.min() + band_m[k]])
         q_lo[k] = near[(near.size - 1) // 2]
         q_hi[k] = near[near.size // 2]
     return q_lo, q_hi

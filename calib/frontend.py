@@ -144,10 +144,12 @@ class Frontend:
         return u / np.linalg.norm(u)
 
     # -- the step ---------------------------------------------------------------------------------------
-    def step(self, scan: Scan, x_now: np.ndarray | None, gen: int = 0, heading=None) -> FrameResult:
+    def step(self, scan: Scan, x_now: np.ndarray | None, gen: int = 0, heading=None,
+             straight: bool = False) -> FrameResult:
         """One frame: the shared stages. x_now : (3,) the calibrator's current travel direction (sensor
         frame) or None; gen : its generation, passed on to the tracks started now; heading : optional
-        callable giving the travel direction at given positions (calib.detection.describe_clusters)."""
+        callable giving the travel direction at given positions, straight : the road is known straight
+        (calib.detection.describe_clusters)."""
         p = self.params
         pts, t_rel, stamp, ring, inst, r2, dropped = self._clean(scan)
         self._last_stamp = stamp
@@ -201,7 +203,7 @@ class Frontend:
             dets = describe_clusters(fg_pts, t_rel[fg_idx], labels, normal, self.ground.d, u,
                                      p.cluster_min_points, p.cluster_max_extent_m, _MIN_VEHICLE_HEIGHT_M,
                                      None if rings is None else rings[fg_idx], self._n_rings, p.side_band_m,
-                                     heading if u is not None else None)
+                                     heading if u is not None else None, straight)
         # 4. tracking
         finished = self.tracker.step(dets, stamp, u, gen) if fg is not None else []
         self._frame += 1

@@ -36,7 +36,7 @@ FAMILIES = {  # name: (catalogue scenario, overrides, {calibrator: (final err_de
                         {"wen2023": (3.49136, 2.07336), "centreline": (0.14366, -0.08102)}),
     # a T junction whose first fitted vehicles are crossing traffic: the bootstrap must end on the road the
     # sensor stands beside, not the crossing one 90 deg away
-    "tee": ("tee", {}, {"wen2023": (33.5827, 33.5827), "centreline": (0.02567, 0.01272)}),
+    "tee": ("tee", {}, {"wen2023": (33.5827, 33.5827), "centreline": (0.02313, 0.00653)}),
     "yaw40": ("straight", {"duration_s": 30.0, "mount.yaw_deg": 40.0, "mount.pitch_deg": 10.0, "mount.roll_deg": -6.0},
               {"wen2023": (0.20535, 0.03636), "centreline": (0.00364, 0.00051)}),
 }

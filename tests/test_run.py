@@ -75,10 +75,11 @@ def paper_run(tmp_path_factory):
 
 
 # paper_run's final estimate and positioning, measured (deterministic); the angle band is far inside the
-# 0.015 deg a mis-reported rotation adds (the remaining yaw error is range noise on the near side, README)
-PAPER_RUN_EST_DEG = {"roll_deg": 4.00115, "pitch_deg": 9.99982, "yaw_deg": 5.98823}  # centreline's road model
+# 0.015 deg a mis-reported rotation adds (yaw moved 5.98823 -> 6.00101 when the near side's band began to
+# narrow with the ray's across-road share on a straight road: the rear face no longer pulls it in far away)
+PAPER_RUN_EST_DEG = {"roll_deg": 4.00271, "pitch_deg": 9.99894, "yaw_deg": 6.00101}  # centreline's road model
 PAPER_RUN_POSITIONING_M = {
-    "calibrated": {"longitudinal_rmse_m": 0.01731, "lateral_rmse_m": 0.04943, "vertical_rmse_m": 0.00281},
+    "calibrated": {"longitudinal_rmse_m": 0.01712, "lateral_rmse_m": 0.04846, "vertical_rmse_m": 0.00187},
     "uncalibrated": {"longitudinal_rmse_m": 1.5642, "lateral_rmse_m": 3.7854, "vertical_rmse_m": 6.7036},
 }
 
@@ -89,8 +90,16 @@ def test_final_estimate_is_pinned(paper_run):
     assert final is not None and result.summary["vehicles_fitted"] == 43
     for key, pinned in PAPER_RUN_EST_DEG.items():
         assert final["est"][key] == pytest.approx(pinned, abs=0.002), key
-    assert final["err_deg"] == pytest.approx(0.01203, abs=0.002)
+    assert final["err_deg"] == pytest.approx(0.00292, abs=0.002)
     assert result.summary["converged_after_vehicles"] == 2
+
+
+def test_three_cm_of_range_noise_on_a_straight_road_leaves_at_most_0_01_deg_from_30_vehicles_on(paper_run):
+    """The paper's straight road with its 3 cm range noise (issue 8's target): from the 30th fitted vehicle
+    on, every frame's estimate is within 0.01 deg."""
+    _, result = paper_run
+    late = [r["err_deg"] for r in read_metrics(result.out_dir) if r["vehicles_fitted"] >= 30]
+    assert late and max(late) <= 0.01, max(late)
 
 
 def test_positioning_rmse_is_pinned(paper_run):

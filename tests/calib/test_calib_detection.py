@@ -56,6 +56,30 @@ def test_near_side_point_is_exact_whatever_faces_are_seen():
         assert abs(det.near_side[0, 0] - pts[:, 0].mean()) < 1e-4
 
 
+def test_far_near_side_on_a_straight_road_is_not_pulled_in_by_the_rear_face():
+    """A car 70 m down a straight road, 8 m across, 3 cm range noise: 6 returns on its grazed side and 60
+    on its rear face. Across the road that noise is 3 cm x |w . ray| = 3.7 mm, so the side points lie
+    within ~1 cm of the side; a 15 cm band also takes in the rear face's points, spread evenly across it,
+    and its median moves inwards. Narrowed by |w . ray| on a straight road, the band holds the side only."""
+    u = np.array([1.0, 0.0, 0.0])
+    err = {False: [], True: []}
+    for trial in range(200):
+        rng = np.random.default_rng(trial)
+        side = _box_surface(rng, 70.0, 8.0, n=6, roof=False, front=False)
+        rear = _box_surface(rng, 70.0, 8.0, n=60, side=False, roof=False)
+        pts = np.vstack([side, rear]).astype(np.float64)
+        pts += rng.normal(0.0, 0.03, (len(pts), 1)) * pts / np.linalg.norm(pts, axis=1, keepdims=True)
+        pts = pts.astype(np.float32)
+        for straight in (False, True):
+            det = describe_clusters(pts, np.zeros(len(pts), np.float32), np.zeros(len(pts), np.int64), UP, D_ROAD,
+                                    u, 5, 30.0, 0.4, side_band_m=0.15, straight=straight)
+            err[straight].append(det.near_side[0, 1] - 8.0)
+    # 200 trials of a median of ~6 side points (1.25 x 3.7 mm / sqrt 6 each): a mean within 0.5 mm is 4
+    # standard errors; the full band's is metres of rear face times a share, 7.7 mm measured
+    assert abs(np.mean(err[True])) < 0.0005
+    assert np.mean(err[False]) > 0.005
+
+
 def test_small_low_and_huge_clusters_are_not_vehicles():
     rng = np.random.default_rng(2)
     car = _box_surface(rng, 20.0, 6.6)
@@ -136,9 +160,9 @@ def test_label_order_and_band_middle_match_numpy():
     starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
     seg = np.repeat(np.arange(counts.size), counts)
     q = np.round(rng.normal(0, 0.2, seg.size), 2)  # ties at 1 cm
-    for band in (0.0, 0.15, 0.5):
+    for band in (np.full(counts.size, 0.0), np.full(counts.size, 0.15), rng.uniform(0.0, 0.5, counts.size)):
         q_sorted = q[np.lexsort((q, seg))]
-        in_band = np.add.reduceat((q_sorted <= q_sorted[starts][seg] + band).astype(np.int64), starts)
+        in_band = np.add.reduceat((q_sorted <= q_sorted[starts][seg] + band[seg]).astype(np.int64), starts)
         lo, hi = _band_middle(q, starts, band)
         np.testing.assert_array_equal(lo, q_sorted[starts + (in_band - 1) // 2])
         np.testing.assert_array_equal(hi, q_sorted[starts + in_band // 2])
