@@ -319,8 +319,17 @@ class RoadModel:
         trajectories. window_m : the fit's reach along the road (default the model's); leave_out : a
         jackknife fold (`_current`)."""
         fit = None
-        for _ in range(iterations):
-            new = self._fit_once(x, normal, self.window_m if window_m is None else window_m, leave_out)
+        w = self.window_m if window_m is None else window_m
+        for k in range(iterations):
+            new = self._fit_once(x, normal, w, leave_out)
+            if new is None and k == 0 and window_m is None:
+                # fewer than 3 trajectories reach into the window (a sensor high above its beams' lowest
+                # elevation sees no vehicle within ~30 m): twice the reach, where the shape fits as tightly
+                # as a trajectory must (on a sharp bend 3 trajectories 100 m long fit no shape)
+                new = self._fit_once(x, normal, 2.0 * w, leave_out)
+                if new is None or new.residual_m > self.reject_m:
+                    return None
+                w *= 2.0
             if new is None:
                 return fit
             fit = new
@@ -345,8 +354,9 @@ class RoadModel:
             c = float(cross3(fit.tangent, other.tangent) @ normal)
             return float(np.degrees(np.arcsin(np.clip(c, -1.0, 1.0))))
 
-        model = [turn_deg(self.fit(fit.tangent, normal, 1, window_m=self.window_m * k)) for k in windows]
-        jack = [turn_deg(self.fit(fit.tangent, normal, 1, leave_out=(fold, folds))) for fold in range(folds)]
+        model = [turn_deg(self.fit(fit.tangent, normal, 1, window_m=fit.window_m * k)) for k in windows]
+        jack = [turn_deg(self.fit(fit.tangent, normal, 1, window_m=fit.window_m, leave_out=(fold, folds)))
+                for fold in range(folds)]
         # half the range of the tangents over the windows (this fit's among them), as for a jump's place
         model_deg = 0.5 * float(np.ptp([0.0] + [t for t in model if t is not None]))
         j = np.array([t for t in jack if t is not None])

@@ -181,6 +181,32 @@ def test_too_few_trajectories_give_no_fit():
     assert model.fit(X, UP) is None
 
 
+def _seen_beyond(radius_m: float, vehicles: int, sides: tuple[bool, ...], rng) -> RoadModel:
+    """Drives seen only 52-95 m from the station (a VLP-16 8 m up sees no roof within ~25 m, and its sparse
+    beams break tracks), on the approach (False) and/or beyond (True), mount turned 7 deg."""
+    model = RoadModel()
+    s_full = np.arange(-95.0, 95.0, 2.5)
+    heading = (lambda s: np.zeros_like(s)) if np.isinf(radius_m) else (lambda s: s / radius_m)
+    for k in range(vehicles):
+        p = _lane(heading, (5.0, 8.5)[k % 2], s_full, rng) @ _rotz(7.0).T
+        t = 3.0 * k + s_full / SPEED_MPS
+        for beyond in sides:
+            seen = s_full >= 52.0 if beyond else s_full <= -52.0
+            model.add(p[seen], t[seen])
+    return model
+
+
+def test_a_near_field_no_trajectory_reaches_widens_the_window_where_a_shape_fits():
+    """No trajectory reaches into the 50 m window: the fit reaches twice as far, and on a straight road its
+    tangent is the road's; three drives on the approach to a 100 m bend fit no shape of the basis as
+    tightly as a trajectory must (a line misses them by 0.95 m): no fit, rather than a line's tangent."""
+    rng = np.random.default_rng(6)
+    fit = _seen_beyond(np.inf, 12, (False, True), rng).fit(_rotz(7.0) @ _rotz(1.0) @ X, UP)  # started 1 deg off
+    assert fit is not None and fit.window_m == 100.0
+    assert np.degrees(np.arccos(np.clip(fit.tangent @ (_rotz(7.0) @ X), -1, 1))) < 0.01
+    assert _seen_beyond(100.0, 3, (False,), rng).fit(_rotz(7.0) @ X, UP) is None
+
+
 def _straight_model(offsets, rng, lane_change_at=None):
     """A road model of straight drives along +X at `offsets` (their near sides, m left of the sensor), all
     through the station; lane_change_at: one more drive that moves 3.5 m left at s = 0."""
