@@ -320,16 +320,18 @@ class RoadModel:
         jackknife fold (`_current`)."""
         fit = None
         w = self.window_m if window_m is None else window_m
+        wide = False
         for k in range(iterations):
             new = self._fit_once(x, normal, w, leave_out)
-            if new is None and k == 0 and window_m is None:
-                # fewer than 3 trajectories reach into the window (a sensor high above its beams' lowest
-                # elevation sees no vehicle within ~30 m): twice the reach, where the shape fits as tightly
-                # as a trajectory must (on a sharp bend 3 trajectories 100 m long fit no shape)
-                new = self._fit_once(x, normal, 2.0 * w, leave_out)
-                if new is None or new.residual_m > self.reject_m:
-                    return None
-                w *= 2.0
+            if new is None and k == 0 and window_m is None and self._near_field_unseen(x, normal, 0.5 * w):
+                # no fit within the window, and no vehicle seen within half of it (a sensor high above its
+                # beams' lowest elevation: a VLP-16 8 m up sees no roof within ~25 m): twice the reach, for
+                # a straight road only, a line as tight as a trajectory must be. A shape's terms over twice
+                # the reach take up what the window leaves out (a junction's turning lanes, a bend's far side)
+                w, wide = 2.0 * w, True
+                new = self._fit_once(x, normal, w, leave_out)
+            if new is not None and wide and (new.columns != (0,) or new.residual_m > self.reject_m):
+                new = None
             if new is None:
                 return fit
             fit = new
@@ -337,6 +339,11 @@ class RoadModel:
                 break
             x = fit.tangent
         return fit
+
+    def _near_field_unseen(self, x: np.ndarray, normal: np.ndarray, reach_m: float) -> bool:
+        """No kept trajectory has a position within reach_m of the station along the road."""
+        coords, _ = self._frame_coords(x, normal)
+        return all(np.min(np.abs(s)) > reach_m for s, _, _ in coords if s.size)
 
     def tangent_spread_deg(self, fit: RoadFit, normal: np.ndarray, windows: tuple[float, ...] = (0.8, 1.4),
                            folds: int = 5) -> tuple[float, float]:

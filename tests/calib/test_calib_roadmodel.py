@@ -196,15 +196,17 @@ def _seen_beyond(radius_m: float, vehicles: int, sides: tuple[bool, ...], rng) -
     return model
 
 
-def test_a_near_field_no_trajectory_reaches_widens_the_window_where_a_shape_fits():
-    """No trajectory reaches into the 50 m window: the fit reaches twice as far, and on a straight road its
-    tangent is the road's; three drives on the approach to a 100 m bend fit no shape of the basis as
-    tightly as a trajectory must (a line misses them by 0.95 m): no fit, rather than a line's tangent."""
+def test_a_near_field_no_trajectory_reaches_widens_the_window_on_a_straight_road():
+    """No trajectory reaches into the 50 m window: on a straight road the fit reaches twice as far, and its
+    tangent is the road's; three drives on the approach to a 100 m bend fit no line as tightly as a
+    trajectory must (it misses them by 0.95 m), and twelve on both sides of a 400 m bend take shape terms:
+    no fit, rather than a line's tangent or a shape 100 m long."""
     rng = np.random.default_rng(6)
     fit = _seen_beyond(np.inf, 12, (False, True), rng).fit(_rotz(7.0) @ _rotz(1.0) @ X, UP)  # started 1 deg off
     assert fit is not None and fit.window_m == 100.0
     assert np.degrees(np.arccos(np.clip(fit.tangent @ (_rotz(7.0) @ X), -1, 1))) < 0.01
     assert _seen_beyond(100.0, 3, (False,), rng).fit(_rotz(7.0) @ X, UP) is None
+    assert _seen_beyond(400.0, 12, (False, True), rng).fit(_rotz(7.0) @ X, UP) is None
 
 
 def _straight_model(offsets, rng, lane_change_at=None):
