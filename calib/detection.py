@@ -317,7 +317,8 @@ def _dot3(a0, a1, a2, b0, b1, b2):
 @njit(cache=True, nogil=True)
 def _band_middle(q, starts, band_m):
     """Per segment [starts[k], starts[k+1]) of q: the two middle values (equal for an odd count) of the
-    values within band_m[k] of the segment's minimum (q <= min + band_m), i.e. the median's two halves."""
+    values within band_m[k] of the segment's minimum (q <= min + band_m[k]), i.e. the median's two halves.
+    band_m (m,) one band per segment."""
     m = starts.size
     q_lo = np.empty(m)
     q_hi = np.empty(m)
