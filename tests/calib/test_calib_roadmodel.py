@@ -44,15 +44,16 @@ def _lane(heading, offset_m, s, rng, wander_m=0.02):
 SPEED_MPS = 20.0
 
 
-def _fill(model, heading, rng, lanes=(5.0, 8.5), n=30, blind_m=14.0, mount_deg=0.0, headway_s=3.0):
+def _fill(model, heading, rng, lanes=(5.0, 8.5), n=30, blind_m=14.0, mount_deg=0.0, headway_s=3.0,
+          reach_m=70.0, beyond=True):
     """Tracks broken by the blind zone: approaching and leaving halves are separate trajectories (vehicle k
-    passes the station at k · headway_s, at SPEED_MPS)."""
-    s_full = np.arange(-70.0, 70.0, 2.5)
+    passes the station at k · headway_s, at SPEED_MPS), seen out to reach_m; beyond=False: the approach only."""
+    s_full = np.arange(-reach_m, reach_m, 2.5)
     R = _rotz(mount_deg)
     for k in range(n):
         p = _lane(heading, lanes[k % len(lanes)], s_full, rng)
         t = k * headway_s + s_full / SPEED_MPS
-        for half in (s_full < -blind_m, s_full > blind_m):
+        for half in (s_full < -blind_m, s_full > blind_m)[:2 if beyond else 1]:
             model.add(p[half] @ R.T, t[half])
 
 
@@ -181,32 +182,24 @@ def test_too_few_trajectories_give_no_fit():
     assert model.fit(X, UP) is None
 
 
-def _seen_beyond(radius_m: float, vehicles: int, sides: tuple[bool, ...], rng) -> RoadModel:
-    """Drives seen only 52-95 m from the station (a VLP-16 8 m up sees no roof within ~25 m, and its sparse
-    beams break tracks), on the approach (False) and/or beyond (True), mount turned 7 deg."""
-    model = RoadModel()
-    s_full = np.arange(-95.0, 95.0, 2.5)
-    heading = (lambda s: np.zeros_like(s)) if np.isinf(radius_m) else (lambda s: s / radius_m)
-    for k in range(vehicles):
-        p = _lane(heading, (5.0, 8.5)[k % 2], s_full, rng) @ _rotz(7.0).T
-        t = 3.0 * k + s_full / SPEED_MPS
-        for beyond in sides:
-            seen = s_full >= 52.0 if beyond else s_full <= -52.0
-            model.add(p[seen], t[seen])
-    return model
-
-
 def test_a_near_field_no_trajectory_reaches_widens_the_window_on_a_straight_road():
     """No trajectory reaches into the 50 m window: on a straight road the fit reaches twice as far, and its
     tangent is the road's; three drives on the approach to a 100 m bend fit no line as tightly as a
     trajectory must (it misses them by 0.95 m), and twelve on both sides of a 400 m bend take shape terms:
-    no fit, rather than a line's tangent or a shape 100 m long."""
+    no fit, rather than a line's tangent or a shape 100 m long. Drives seen only 52-95 m from the station:
+    a VLP-16 8 m up sees no roof within ~25 m, and its sparse beams break tracks."""
     rng = np.random.default_rng(6)
-    fit = _seen_beyond(np.inf, 12, (False, True), rng).fit(_rotz(7.0) @ _rotz(1.0) @ X, UP)  # started 1 deg off
+
+    def seen_beyond(heading, n, beyond=True):
+        model = RoadModel()
+        _fill(model, heading, rng, n=n, blind_m=52.0, mount_deg=7.0, reach_m=95.0, beyond=beyond)
+        return model
+
+    fit = seen_beyond(lambda s: np.zeros_like(s), 12).fit(_rotz(7.0) @ _rotz(1.0) @ X, UP)  # started 1 deg off
     assert fit is not None and fit.window_m == 100.0
     assert np.degrees(np.arccos(np.clip(fit.tangent @ (_rotz(7.0) @ X), -1, 1))) < 0.01
-    assert _seen_beyond(100.0, 3, (False,), rng).fit(_rotz(7.0) @ X, UP) is None
-    assert _seen_beyond(400.0, 12, (False, True), rng).fit(_rotz(7.0) @ X, UP) is None
+    assert seen_beyond(lambda s: s / 100.0, 3, beyond=False).fit(_rotz(7.0) @ X, UP) is None
+    assert seen_beyond(lambda s: s / 400.0, 12).fit(_rotz(7.0) @ X, UP) is None
 
 
 def _straight_model(offsets, rng, lane_change_at=None):
