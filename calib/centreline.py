@@ -190,7 +190,8 @@ class Centreline:
         bend = int(np.sign(vd.bend_sign)) if vd.curved else 0
         self._bends.append(bend)
         votes = np.array(self._bends)
-        road_bends = bend != 0 and np.count_nonzero(votes) >= max(3, 0.6 * votes.size)
+        bending = bool(np.count_nonzero(votes) >= max(3, 0.6 * votes.size))  # most recent vehicles curve
+        road_bends = bend != 0 and bending
         if road_bends and vd.curve_rms_m <= p.straightness_max_m:
             direction = vd.tangent  # a smooth bend: its tangent at the sensor's station
         elif vd.rms_m <= p.straightness_max_m:
@@ -204,7 +205,7 @@ class Centreline:
                              ] if line else None
         self._straight.append((line, float(np.median(np.linalg.norm(
             along - np.outer(along @ vd.direction, vd.direction), axis=1))), path))
-        if line and not self._trusted() and self._adopt_main_movement():
+        if line and not self._trusted() and self._adopt_main_movement(bending):
             return False
         # a run of same-sign residuals beyond bump_dir_deg: the sensor turned about the road normal. Only
         # straight drives vote: the chords and circle tangents of curved tracks on a bend's entry or exit
@@ -228,11 +229,15 @@ class Centreline:
                     return False
         return added
 
-    def _adopt_main_movement(self) -> bool:
+    def _adopt_main_movement(self, bending: bool) -> bool:
         """While the road model is not trusted: when the straight drives nearest the sensor (the road it is
         mounted beside; at a junction the first vehicles may all be crossing traffic, farther out) are
         another movement than the current X, start again from that movement (directions folded: both
-        senses of one road count together). True if it did."""
+        senses of one road count together). Not on a bend (`bending`: most recent vehicles curve) whose
+        road model holds its trajectories (residual within road_reject_m): straight-looking drives over a
+        bend are its chords, not another road. True if it did."""
+        if bending and self._fit is not None and self._fit.residual_m <= self.params.road_reject_m:
+            return False
         kept = [(e, st) for e, st in zip(self._dirs.recent, self._straight) if st[0]]
         if len(kept) < 3:
             return False

@@ -3,6 +3,7 @@ the calibrator comparison needs. Used by the pinned per-family results (test_cal
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 from scipy.spatial.transform import Rotation
@@ -11,7 +12,10 @@ from calib import Scan, make_calibrator
 from sim.config import Scenario
 from sim.frames import geodesic_deg
 from sim.loop.run import build_world, seeds, with_native_sensor
+from sim.stress.cells import expand
+from sim.stress.plan import load_plan
 from sim.world.traffic import TrafficSim
+from tools.cli import catalogue_dir, find_scenario
 
 
 def shared_run(scenario: Scenario, calibrators: tuple[str, ...]) -> dict[str, dict]:
@@ -45,6 +49,15 @@ def shared_run(scenario: Scenario, calibrators: tuple[str, ...]) -> dict[str, di
     return {name: {"err_deg": geodesic_deg(e.R, R), "yaw_err_deg": _yaw_deg(e.R) - _yaw_deg(R),
                    "unc_deg": e.uncertainty_deg, "vehicles": e.vehicles_fitted, "ready": e.ready}
             for name, (e, R) in last.items()}
+
+
+def plan_cell(plan_name: str, want: dict, seed_index: int = 0):
+    """The centreline cell of a shipped plan (scenarios/stress/<plan_name>.toml) with the values `want`, at
+    the plan's seed_index-th seed."""
+    plan = load_plan(catalogue_dir() / "stress" / f"{plan_name}.toml", find_base=find_scenario)
+    want = {**want, "calibrator.name": "centreline"}
+    (cell,) = [c for c in expand(plan) if all(c.values.get(k) == v for k, v in want.items())]
+    return dataclasses.replace(cell.scenario, seed=plan.seeds[seed_index])
 
 
 def _yaw_deg(R) -> float:

@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from calib_sim import shared_run
+from calib_sim import plan_cell, shared_run
 
 from sim.config import load_scenario, with_overrides
 from tools.cli import catalogue_dir
@@ -57,3 +57,13 @@ def test_final_errors_of_both_calibrators_are_pinned(family):
     # twisting surface) the default holds
     if family in ("arc", "arc_inside", "s_curve", "crest", "banking_run_in", "banking_run_off", "tee"):
         assert result["centreline"]["err_deg"] < 0.5 * result["wen2023"]["err_deg"]
+
+
+def test_drives_that_look_straight_over_a_bend_do_not_restart_the_bootstrap():
+    # the curves plan's 200 m bend, the mount outside it at the apex: drives seen on one side of it look
+    # straight (chords, 21-24 deg off the station's tangent) and agree; they are the bend, not another
+    # road, while the road model holds its curved trajectories. They restarted the bootstrap 25 s in: the
+    # run ended on 7 fitted vehicles, 0.65 deg off. The plan's pass is 0.1 deg
+    r = shared_run(plan_cell("curves", {"road.kind": "arc", "road.radius_m": 200.0, "mount.station_m": 120.0,
+                                        "mount.offset_m": 6.0}), ("centreline",))["centreline"]
+    assert r["ready"] and r["vehicles"] >= 20 and r["err_deg"] <= 0.1, r

@@ -4,30 +4,16 @@ seed, same scans); the bounds asserted are the physics of each case, not the mea
 
 from __future__ import annotations
 
-import dataclasses
 import math
 
-from calib_sim import shared_run
-
-from sim.stress.cells import expand
-from sim.stress.plan import load_plan
-from tools.cli import catalogue_dir, find_scenario
+from calib_sim import plan_cell, shared_run
 
 ISSUE_TARGET_DEG = 0.05  # the accuracy issue 8 asks of every cell
 
 
-def _plan_cell(plan_name: str, want: dict, seed_index: int = 0):
-    """The centreline cell of a shipped plan (scenarios/stress/<plan_name>.toml) with the values `want`, at
-    the plan's seed_index-th seed."""
-    plan = load_plan(catalogue_dir() / "stress" / f"{plan_name}.toml", find_base=find_scenario)
-    want = {**want, "calibrator.name": "centreline"}
-    (cell,) = [c for c in expand(plan) if all(c.values.get(k) == v for k, v in want.items())]
-    return dataclasses.replace(cell.scenario, seed=plan.seeds[seed_index])
-
-
 def _curves_cell(kind: str, radius_m: float, station_m: float, offset_m: float):
     """The centreline cell of the shipped curves plan with these values, at the plan's seed."""
-    return _plan_cell("curves", {"road.kind": kind, "road.radius_m": radius_m, "mount.station_m": station_m,
+    return plan_cell("curves", {"road.kind": kind, "road.radius_m": radius_m, "mount.station_m": station_m,
                                  "mount.offset_m": offset_m})
 
 
@@ -53,7 +39,7 @@ def test_drives_across_a_bend_exit_are_judged_against_the_models_own_chord_of_th
     # tangent. The bound compares them with the road model's own line over each drive, so a right model is
     # not charged those degrees (it was: 3.6 deg on a 0.1 deg error)
     exit_turn_deg = math.degrees(19.0 / 300.0)
-    sc = _plan_cell("crossfall", {"road.crossfall_pct": 0.0, "road.superelevation_pct": 0.0,
+    sc = plan_cell("crossfall", {"road.crossfall_pct": 0.0, "road.superelevation_pct": 0.0,
                                   "road.bidirectional": False, "mount.station_m": 300.0}, seed_index=1)
     r = shared_run(sc, ("centreline",))["centreline"]
     assert r["ready"] and r["err_deg"] <= r["unc_deg"] < 0.25 * exit_turn_deg
