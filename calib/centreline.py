@@ -64,6 +64,7 @@ class Centreline:
         self._fitted = 0
         self._surface = RoadSurface(seed=p.seed)
         self._gen_stamps: list[float] = []  # when the road model reached generation 1, 2 (see _track_gen)
+        self._was_trusted = False  # a fit has rested on road_min_gen_tracks trajectories since the restart
         self._trajectories: deque = deque(maxlen=5)
         self._bends: deque = deque(maxlen=15)  # curvature sign of recent tracks (0 = straight)
         self._R = np.eye(3)
@@ -91,6 +92,7 @@ class Centreline:
         self._fitted = 0
         self._surface.reset()
         self._gen_stamps = []
+        self._was_trusted = False
 
     def _follows_road(self, positions: np.ndarray) -> bool:
         """The trajectory (m, 3) keeps its offset from the road model's shape like the model's own
@@ -107,8 +109,11 @@ class Centreline:
         return bool(np.std(off) <= max(self.params.road_reject_m, 3.0 * f.residual_m))
 
     def _trusted(self) -> bool:
-        """The road model's shape rests on enough trajectories to steer the tracked points."""
-        return self._fit is not None and self._fit.tracks >= self.params.road_min_gen_tracks
+        """The road model's shape rests on enough trajectories to steer the tracked points (or did: a
+        newer generation's first fits rest on fewer, and refine the shape they were tracked with)."""
+        if self._fit is not None and self._fit.tracks >= self.params.road_min_gen_tracks:
+            self._was_trusted = True
+        return self._fit is not None and self._was_trusted
 
     def _track_gen(self, born_s: float) -> int:
         """Road-model generation a track was tracked with (born at born_s, scan stamp seconds)."""
@@ -128,7 +133,10 @@ class Centreline:
 
     def update(self, scan: Scan) -> Estimate:
         """One frame in, the current estimate out."""
-        heading = self._fit.heading if self._trusted() and self.params.own_heading else None
+        # each vehicle's near side across the road model's heading at it, from the first fit on: on a bend
+        # a vehicle turned by s/R against X shows its near corner as the extreme, |s|/R times half its
+        # length off its side (0.5 m at 45 m on a 200 m bend), and the lanes' shapes bend with it
+        heading = self._fit.heading if self._fit is not None and self.params.own_heading else None
         # a straight-line model, and straight drives but for lane changes: every vehicle runs along X, and
         # the tracked near side's band may narrow (on a bend a vehicle turned against X shows its corner)
         straight = (self._fit is not None and self._fit.columns == (0,) and len(self._bends) >= 3

@@ -108,7 +108,8 @@ class CentrelineParams(Wen2023Params):
 
     side_band_m: float = _p(0.15, 0.0, 2.0)  # [m] (the paper's tracked point: the extreme, 0)
     near_side_curved: bool = _p(True)  # (bends: a line drops an arc's ends or middle)
-    own_heading: bool = _p(False)  # near side across the road model's local direction (bends), not the overall X
+    own_heading: bool = _p(True)  # near side across the road model's local direction (bends), not the overall X
+    # (false: across X everywhere, as the paper's tracked point)
     straightness_max_m: float = _p(0.1, 0.001, 100.0)  # [m] RMS residual off the road model; lane changers fail it
     dir_gate_deg: float = _p(2.0, 0.01, 90.0)  # [deg] directions farther from the estimate are outliers
     # road model (calib.roadmodel)

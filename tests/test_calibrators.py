@@ -14,31 +14,31 @@ from tools.cli import catalogue_dir
 
 TOL_DEG = 0.004
 FAMILIES = {  # name: (catalogue scenario, overrides, {calibrator: (final err_deg, final yaw error deg)})
-    "arc": ("arc", {"duration_s": 40.0}, {"wen2023": (0.24118, -0.24118), "centreline": (0.02959, -0.02956)}),
+    "arc": ("arc", {"duration_s": 40.0}, {"wen2023": (0.24118, -0.24118), "centreline": (0.00482, -0.00468)}),
     "arc_inside": ("arc", {"duration_s": 40.0, "mount.offset_m": -13.0},
-                   {"wen2023": (0.77585, 0.77585), "centreline": (0.03333, -0.03323)}),
-    "s_curve": ("s_curve", {"duration_s": 40.0}, {"wen2023": (16.05903, 16.05903), "centreline": (0.22281, -0.22275)}),
+                   {"wen2023": (0.77585, 0.77585), "centreline": (0.03903, 0.03906)}),
+    "s_curve": ("s_curve", {"duration_s": 40.0}, {"wen2023": (16.05903, 16.05903), "centreline": (0.06382, -0.06382)}),
     "two_way": ("two_way", {"duration_s": 30.0}, {"wen2023": (0.06769, 0.06769), "centreline": (0.00747, -0.00213)}),
     # an 8 % crest on a 100 m vertical curve centred on the station (the vertical plan's worst cell for a
     # plane through the window's ground: a parabola's mean slope is not its slope at the station)
     "crest": ("grade", {"duration_s": 30.0, "road.grade_pct": 4.0, "road.grade_end_pct": -4.0,
                         "road.vertical_curve_m": 100.0, "road.vertical_curve_offset_m": 0.0},
-              {"wen2023": (0.53157, 0.01169), "centreline": (0.007, 0.00241)}),
+              {"wen2023": (0.53157, 0.01169), "centreline": (0.00472, 0.0037)}),
     # a 6 % banked bend, mount on the approach inside the 60 m run-in (the surface twists along the road)
     "banking_run_in": ("banked_curve", {"duration_s": 30.0, "road.lanes": 2, "road.crossfall_pct": 0.0,
                                         "mount.station_m": 80.0},
-                       {"wen2023": (3.81614, -1.78658), "centreline": (0.07303, -0.07109)}),
+                       {"wen2023": (3.81614, -1.78658), "centreline": (0.0529, -0.04893)}),
     # the same bend's exit, mount 19 m before the bend ends: its run-off starts 11 m before the station, in
     # the blind zone (constant bank on one side, linear on the other; one twist through both left the tilt
     # 0.37 deg off, the cubic cross slope 0.12: the final error less its yaw part)
     "banking_run_off": ("banked_curve", {"duration_s": 30.0, "road.lanes": 2, "road.crossfall_pct": 0.0,
                                          "mount.station_m": 300.0},
-                        {"wen2023": (3.49136, 2.07336), "centreline": (0.14366, -0.08102)}),
+                        {"wen2023": (3.49136, 2.07336), "centreline": (0.11938, -0.01937)}),
     # a T junction whose first fitted vehicles are crossing traffic: the bootstrap must end on the road the
     # sensor stands beside, not the crossing one 90 deg away
-    "tee": ("tee", {}, {"wen2023": (33.5827, 33.5827), "centreline": (0.02313, 0.00653)}),
+    "tee": ("tee", {}, {"wen2023": (33.5827, 33.5827), "centreline": (0.02907, 0.0085)}),
     "yaw40": ("straight", {"duration_s": 30.0, "mount.yaw_deg": 40.0, "mount.pitch_deg": 10.0, "mount.roll_deg": -6.0},
-              {"wen2023": (0.20535, 0.03636), "centreline": (0.00364, 0.00051)}),
+              {"wen2023": (0.20535, 0.03636), "centreline": (0.00295, 0.0024)}),
 }
 
 
@@ -67,3 +67,13 @@ def test_drives_that_look_straight_over_a_bend_do_not_restart_the_bootstrap():
     r = shared_run(plan_cell("curves", {"road.kind": "arc", "road.radius_m": 200.0, "mount.station_m": 120.0,
                                         "mount.offset_m": 6.0}), ("centreline",))["centreline"]
     assert r["ready"] and r["vehicles"] >= 20 and r["err_deg"] <= 0.1, r
+
+
+def test_a_vehicle_turned_against_x_on_a_bend_is_measured_across_its_own_heading():
+    # the curves plan's 200 m bend, the mount inside it at the apex: a vehicle 45 m along is turned by
+    # 45/200 rad against X, and across X its near corner sticks out of its side by that times half its
+    # length (~0.5 m); the lanes' shapes bent with it and the tangent ended 0.196 deg off. Across the road
+    # model's heading the issue's 0.05 deg holds
+    r = shared_run(plan_cell("curves", {"road.kind": "arc", "road.radius_m": 200.0, "mount.station_m": 120.0,
+                                        "mount.offset_m": -10.0}), ("centreline",))["centreline"]
+    assert r["ready"] and r["err_deg"] <= 0.05, r

@@ -76,8 +76,10 @@ def paper_run(tmp_path_factory):
 
 # paper_run's final estimate and positioning, measured (deterministic); the angle band is far inside the
 # 0.015 deg a mis-reported rotation adds (yaw moved 5.98823 -> 6.00101 when the near side's band began to
-# narrow with the ray's across-road share on a straight road: the rear face no longer pulls it in far away)
-PAPER_RUN_EST_DEG = {"roll_deg": 4.00271, "pitch_deg": 9.99894, "yaw_deg": 6.00101}  # centreline's road model
+# narrow with the ray's across-road share on a straight road: the rear face no longer pulls it in far away;
+# 6.00101 -> 6.00356 when the near side came to be measured across the road model's own heading: its
+# generations then supersede the tracks of the bootstrap's coarser X, and the fit rests on fewer)
+PAPER_RUN_EST_DEG = {"roll_deg": 4.00271, "pitch_deg": 9.99894, "yaw_deg": 6.00356}  # centreline's road model
 PAPER_RUN_POSITIONING_M = {
     "calibrated": {"longitudinal_rmse_m": 0.01712, "lateral_rmse_m": 0.04846, "vertical_rmse_m": 0.00187},
     "uncalibrated": {"longitudinal_rmse_m": 1.5642, "lateral_rmse_m": 3.7854, "vertical_rmse_m": 6.7036},
@@ -90,7 +92,7 @@ def test_final_estimate_is_pinned(paper_run):
     assert final is not None and result.summary["vehicles_fitted"] == 43
     for key, pinned in PAPER_RUN_EST_DEG.items():
         assert final["est"][key] == pytest.approx(pinned, abs=0.002), key
-    assert final["err_deg"] == pytest.approx(0.00292, abs=0.002)
+    assert final["err_deg"] == pytest.approx(0.00422, abs=0.002)
     assert result.summary["converged_after_vehicles"] == 2
 
 
