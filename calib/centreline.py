@@ -309,9 +309,10 @@ class Centreline:
         scaled or a fifth of the trajectories is left out (RoadModel.tangent_spread_deg: the blind zone on a
         bend's entry or exit, few or influential vehicles), and how far the vehicles' own directions are
         from the model's prediction of them (`_disagreement_deg`: independent evidence, since a model locked
-        onto the wrong shape mispredicts the vehicles' own lines; where that disagreement is more than three
-        times what both their errors explain, the bound is all of it plus two of the statistics' standard
-        errors); before a road model, the statistics' standard error.
+        onto the wrong shape mispredicts the vehicles' own lines), less in quadrature what the directions'
+        own standard error explains of it; where that disagreement is more than three times what both their
+        errors explain, the bound is all of it plus two of the statistics' standard errors; before a road
+        model, the statistics' standard error.
         Z: the surface's standard error at the reference lane; where the RANSAC plane lies within three
         standard errors of the surface either could be the road's, so their difference counts too. A plane
         alone pins its normal no better than its inlier band over the distance it is fitted to."""
@@ -322,8 +323,10 @@ class Centreline:
         else:
             disagree_deg = self._disagreement_deg(normal)
             own_deg = float(np.sqrt(self._fit.sigma_deg() ** 2 + self._spread[0] ** 2 + self._spread[1] ** 2))
-            yaw_deg = float(np.hypot(own_deg, disagree_deg))
             dirs_se_deg = self._dirs.spread_deg()
+            # the directions' own standard error explains that much of the disagreement; the rest is the model's
+            excess_deg = float(np.sqrt(max(disagree_deg**2 - dirs_se_deg**2, 0.0)))
+            yaw_deg = float(np.hypot(own_deg, excess_deg))
             if disagree_deg > 3.0 * np.hypot(own_deg, dirs_se_deg):
                 # far beyond what either's own error explains: one of them is grossly wrong (a model locked
                 # onto the wrong shape), and the model may be off by the whole disagreement and more
