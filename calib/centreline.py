@@ -229,13 +229,28 @@ class Centreline:
                 vote_res = np.array([e[2] for e in votes])
                 # a turned sensor shifts every vehicle alike; scattered residuals are the road's doing
                 agree = vote_res.size and np.std(vote_res) <= 0.3 * abs(np.mean(vote_res))
-                if len(votes) >= p.bump_votes and agree and not self._follows_road(trk.positions):
+                if (len(votes) >= p.bump_votes and agree and not self._follows_road(trk.positions)
+                        and not self._seen_before(votes, len(last), normal)):
                     events.append(MOUNT_CHANGE)
                     self._mount_changed()
                     self._dirs.reseed(votes)
                     self._straight.extend([straight[k] for k in voting])
                     return False
         return added
+
+    def _seen_before(self, votes: list, window: int, normal: np.ndarray) -> bool:
+        """With a road model: a straight drive older than the last `window` already ran the voters' way
+        (its angle from the current X, like theirs now, within their agreement band): the same road seen
+        again, not a turned sensor. The straight drives of a bend's exit miss the station's tangent by its
+        turn (3.6 deg 19 m before the end of a 300 m bend) from the first one on; a knock turns the drives
+        after it only. (Without a model the statistics are all there is, and drives that agree outvote a
+        bootstrap a stray pulled off.)"""
+        if self._fit is None:
+            return False
+        now = np.array([self._dirs.residual_deg(e[0], normal) for e in votes])
+        band = max(0.3 * abs(float(np.mean(now))), self.params.bump_dir_deg)
+        older = [e for e, st in list(zip(self._dirs.recent, self._straight))[:-window] if st[0]]
+        return any(abs(self._dirs.residual_deg(e[0], normal) - float(np.mean(now))) <= band for e in older)
 
     def _adopt_main_movement(self, bending: bool) -> bool:
         """While the road model is not trusted: when the straight drives nearest the sensor (the road it is
@@ -260,6 +275,10 @@ class Centreline:
         if abs(d[nearest] @ x) >= np.cos(np.radians(MOVEMENT_DEG)):
             return False
         chosen = [(e, st) for (e, st), a in zip(kept, alike[nearest]) if a]
+        # a few strays agree too: the nearest movement replaces X only once it is seen as often as X's own
+        along_x = int(np.count_nonzero(np.abs(d @ x) >= np.cos(np.radians(MOVEMENT_DEG))))
+        if along_x > len(chosen):
+            return False
         self._restart()
         self._dirs.reseed([e for e, _ in chosen])
         self._straight.extend([st for _, st in chosen])

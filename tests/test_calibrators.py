@@ -5,6 +5,8 @@ why in its commit and update it (measured with `python -m pytest tests/test_cali
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 from calib_sim import plan_cell, shared_run
@@ -35,8 +37,9 @@ FAMILIES = {  # name: (catalogue scenario, overrides, {calibrator: (final err_de
                                          "mount.station_m": 300.0},
                         {"wen2023": (3.49136, 2.07336), "centreline": (0.11938, -0.01937)}),
     # a T junction whose first fitted vehicles are crossing traffic: the bootstrap must end on the road the
-    # sensor stands beside, not the crossing one 90 deg away
-    "tee": ("tee", {}, {"wen2023": (33.5827, 33.5827), "centreline": (0.02907, 0.0085)}),
+    # sensor stands beside, not the crossing one 90 deg away (0.029 -> 0.050 when the nearest road had to be
+    # seen as often as the crossing one before it replaces it: 15 vehicles fitted on it instead of 20)
+    "tee": ("tee", {}, {"wen2023": (33.5827, 33.5827), "centreline": (0.04953, 0.04953)}),
     "yaw40": ("straight", {"duration_s": 30.0, "mount.yaw_deg": 40.0, "mount.pitch_deg": 10.0, "mount.roll_deg": -6.0},
               {"wen2023": (0.20535, 0.03636), "centreline": (0.00295, 0.0024)}),
 }
@@ -77,3 +80,15 @@ def test_a_vehicle_turned_against_x_on_a_bend_is_measured_across_its_own_heading
     r = shared_run(plan_cell("curves", {"road.kind": "arc", "road.radius_m": 200.0, "mount.station_m": 120.0,
                                         "mount.offset_m": -10.0}), ("centreline",))["centreline"]
     assert r["ready"] and r["err_deg"] <= 0.05, r
+
+
+def test_straight_drives_past_a_bend_exit_are_no_mount_change():
+    # the crossfall plan's 300 m bend with 2.5 % crossfall and 6 % superelevation, one way, the mount 19 m
+    # before the bend ends: every straight drive misses the station's tangent by the exit's turn, from the
+    # first one on. Four of them agreeing were taken for a turned sensor before the road model was trusted:
+    # the restart left 5 fitted vehicles and 4.4 deg. A knock turns only the drives after it
+    exit_turn_deg = math.degrees(19.0 / 300.0)
+    sc = plan_cell("crossfall", {"road.crossfall_pct": 2.5, "road.superelevation_pct": 6.0,
+                                 "road.bidirectional": False, "mount.station_m": 300.0})
+    r = shared_run(sc, ("centreline",))["centreline"]
+    assert r["ready"] and r["vehicles"] >= 10 and r["err_deg"] < 0.1 * exit_turn_deg, r
