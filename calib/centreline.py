@@ -3,11 +3,13 @@ model of all accepted trajectories (calib.roadmodel) instead of the paper's mean
 
 X is the tangent, at the sensor's station, of a smooth centreline fitted jointly to the trajectories
 (interpolated across the blind zone under the sensor); trajectories that do not follow it (lane changes,
-turns, other movements) are left out. Until the model has three trajectories, X comes from per-vehicle
-tangents (a circle in the road plane on a bend, the line on a straight) gated against the estimate, in
-generations (directions tracked with a coarser X are superseded). Mount changes restart the state: a
-ground-normal jump, or a run of per-vehicle direction residuals of one sign that agree (the sensor turned
-about the road normal; the directions are reseeded from those votes). A moved static scene alone only
+turns, other movements) are left out; each vehicle's near side is measured across the model's heading at
+it (on a bend a vehicle is turned against X). Until the model has three trajectories, X comes from
+per-vehicle tangents (a circle in the road plane on a bend, the line on a straight) gated against the
+estimate, in generations (directions tracked with a coarser X are superseded). Mount changes restart the
+state: a ground-normal jump, or a run of per-vehicle direction residuals of one sign that agree and that
+no straight drive before them showed (the sensor turned about the road normal; the directions are
+reseeded from those votes). A moved static scene alone only
 relearns the background and drops the live tracks (calib.frontend), keeping the road model.
 """
 
