@@ -113,8 +113,6 @@ class Centreline:
     def _trusted(self) -> bool:
         """The road model's shape rests on enough trajectories to steer the tracked points (or did: a
         newer generation's first fits rest on fewer, and refine the shape they were tracked with)."""
-        if self._fit is not None and self._fit.tracks >= self.params.road_min_gen_tracks:
-            self._was_trusted = True
         return self._fit is not None and self._was_trusted
 
     def _track_gen(self, born_s: float) -> int:
@@ -158,6 +156,8 @@ class Centreline:
             self._unfitted = 0
             x0 = self._front.in_plane(self._x())
             self._fit = self._road.fit(x0, ground.normal) or self._fit
+            if self._fit is not None and self._fit.tracks >= self.params.road_min_gen_tracks:
+                self._was_trusted = True
             # (only a new fit or a new trajectory moves them: not recomputed per frame)
             self._lane_m = None if self._fit is None else self._road.reference_offset_m(self._fit)
             self._band = None if self._fit is None else self._road.surface_band(self._fit)
@@ -249,10 +249,10 @@ class Centreline:
         bootstrap a stray pulled off.)"""
         if self._fit is None:
             return False
-        now = np.array([self._dirs.residual_deg(e[0], normal) for e in votes])
-        band = max(0.3 * abs(float(np.mean(now))), self.params.bump_dir_deg)
+        now_deg = float(np.mean([self._dirs.residual_deg(e[0], normal) for e in votes]))
+        band = max(0.3 * abs(now_deg), self.params.bump_dir_deg)
         older = [e for e, st in list(zip(self._dirs.recent, self._straight))[:-window] if st[0]]
-        return any(abs(self._dirs.residual_deg(e[0], normal) - float(np.mean(now))) <= band for e in older)
+        return any(abs(self._dirs.residual_deg(e[0], normal) - now_deg) <= band for e in older)
 
     def _adopt_main_movement(self, bending: bool) -> bool:
         """While the road model is not trusted: when the straight drives nearest the sensor (the road it is

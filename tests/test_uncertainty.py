@@ -14,7 +14,7 @@ ISSUE_TARGET_DEG = 0.05  # the accuracy issue 8 asks of every cell
 def _curves_cell(kind: str, radius_m: float, station_m: float, offset_m: float):
     """The centreline cell of the shipped curves plan with these values, at the plan's seed."""
     return plan_cell("curves", {"road.kind": kind, "road.radius_m": radius_m, "mount.station_m": station_m,
-                                 "mount.offset_m": offset_m})
+                                "mount.offset_m": offset_m})
 
 
 def test_a_gross_failure_on_a_tight_bend_reports_a_large_bound():
@@ -40,6 +40,6 @@ def test_drives_across_a_bend_exit_are_judged_against_the_models_own_chord_of_th
     # not charged those degrees (it was: 3.6 deg on a 0.1 deg error)
     exit_turn_deg = math.degrees(19.0 / 300.0)
     sc = plan_cell("crossfall", {"road.crossfall_pct": 0.0, "road.superelevation_pct": 0.0,
-                                  "road.bidirectional": False, "mount.station_m": 300.0}, seed_index=1)
+                                 "road.bidirectional": False, "mount.station_m": 300.0}, seed_index=1)
     r = shared_run(sc, ("centreline",))["centreline"]
     assert r["ready"] and r["err_deg"] <= r["unc_deg"] < 0.25 * exit_turn_deg
