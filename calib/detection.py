@@ -218,7 +218,8 @@ def describe_clusters(
         # q: lateral distance towards the sensor's side of the cluster; the near side is its low end. Its
         # minimum is pulled towards the sensor by range noise, the more the more points (abeam); the
         # median of the points within side_band_m of it is not (side points spread evenly about it)
-        sign = np.where(np.einsum("ij,ij->i", centroid, wc) >= 0.0, 1.0, -1.0)
+        c_w = np.einsum("ij,ij->i", centroid, wc)  # the centroid's offset across the travel direction
+        sign = np.where(c_w >= 0.0, 1.0, -1.0)
         along, q = _along_and_q(p, np.ascontiguousarray(uc), wc, sign, seg)
         along = np.add.reduceat(along, starts) / counts
         band = np.full(starts.size, side_band_m)
@@ -227,7 +228,7 @@ def describe_clusters(
             # |w · ray|. Far away the ray grazes the side, its noise hardly moves q, and the full band takes
             # in the rear (or front) face, whose points spread evenly over it and pull the median inwards
             # (+12 mm at 75 m on paper_table)
-            across = np.abs(np.einsum("ij,ij->i", centroid, wc)) / np.linalg.norm(centroid, axis=1)
+            across = np.abs(c_w) / np.linalg.norm(centroid, axis=1)
             band *= across
         q_lo, q_hi = _band_middle(q, starts, band)
         lat_side = sign * 0.5 * (q_lo + q_hi)
