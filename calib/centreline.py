@@ -35,6 +35,10 @@ FIT_GROWTH = 0.05  # the road model is refitted once this fraction of its trajec
 MOVEMENT_DEG = 10.0  # [deg] straight drives this close in direction are one movement (bootstrap)
 PATH_POINTS = 16  # positions kept per straight drive, for the model's prediction of its line (_disagreement_deg)
 STRAIGHT_MAX_CURVED = 0.2  # share of recent tracks that may curve (lane changes) on a straight road
+# rain (or fog) shortens every return's reach, and with it every track: a track need span only this share of
+# what most recent moving tracks span (their upper quartile) where that is less than min_track_span_m
+SPAN_SHARE = 0.8
+SPAN_TRACKS = 8  # moving tracks seen before their spans are judged
 SURFACE_WINDOW_M = 30.0  # [m] along the road: the surface is a local model of the station's neighbourhood
 
 
@@ -69,6 +73,7 @@ class Centreline:
         self._was_trusted = False  # a fit has rested on road_min_gen_tracks trajectories since the restart
         self._trajectories: deque = deque(maxlen=5)
         self._bends: deque = deque(maxlen=15)  # curvature sign of recent tracks (0 = straight)
+        self._spans: deque = deque(maxlen=30)  # [m] spans of recent moving tracks (`_min_span_m`)
         self._R = np.eye(3)
         self._has_estimate = False
 
@@ -176,12 +181,21 @@ class Centreline:
                               self._band, SURFACE_WINDOW_M)
         return self._estimate(fr, events)
 
+    def _min_span_m(self) -> float:
+        """The span a fitted track needs: min_track_span_m, or SPAN_SHARE of what most recent moving tracks
+        span where the sensor's reach is shorter (heavy rain: returns end at ~32 m, tracks span 8-10 m)."""
+        if len(self._spans) < SPAN_TRACKS:
+            return self.params.min_track_span_m
+        return min(self.params.min_track_span_m, SPAN_SHARE * float(np.percentile(self._spans, 75)))
+
     def _finish_vehicle(self, trk, events: list[str]) -> bool:
         """Per-vehicle direction and road-model input of one finished track; True when the model took it."""
         p = self.params
         normal = self._front.ground.normal
         vd = track_direction(trk.positions, trk.times, normal)
-        if (vd is None or trk.positions.shape[0] < p.min_track_detections or vd.span_m < p.min_track_span_m
+        if vd is not None and vd.speed_mps >= p.min_speed_mps:
+            self._spans.append(vd.span_m)
+        if (vd is None or trk.positions.shape[0] < p.min_track_detections or vd.span_m < self._min_span_m()
                 or vd.speed_mps < p.min_speed_mps):
             return False  # too short or stationary
         self._trajectories.append(trk.positions)

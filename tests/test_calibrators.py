@@ -92,3 +92,25 @@ def test_straight_drives_past_a_bend_exit_are_no_mount_change():
                                  "road.bidirectional": False, "mount.station_m": 300.0})
     r = shared_run(sc, ("centreline",))["centreline"]
     assert r["ready"] and r["vehicles"] >= 10 and r["err_deg"] < 0.1 * exit_turn_deg, r
+
+
+def test_heavy_rain_shortens_every_track_and_the_road_is_still_found():
+    # 10 mm/h: extinction 0.01 * 10^0.6 = 0.040 /m, so an OS1-64's returns end at ~32 m (L e^(alpha L) =
+    # its clear-air reach); below ~14 m its lowest beam misses the vehicles' sides, and every track spans
+    # 8-10 m, short of min_track_span_m = 20: in 40 s the faults plan's rain cell fitted no vehicle. Spans
+    # judged against what most tracks span, the same vehicles give the issue's 0.05 deg
+    scenario = with_overrides(load_scenario(catalogue_dir() / "straight.toml"), seed=1, duration_s=40.0,
+                              **{"sensor.rain_rate_mm_h": 10.0, "output.rrd": False})
+    r = shared_run(scenario, ("centreline",))["centreline"]
+    assert r["ready"] and r["vehicles"] >= 5 and r["err_deg"] <= 0.05, r
+
+
+def test_the_span_a_track_needs_follows_the_sensors_reach_only_below_the_parameter():
+    from calib.centreline import SPAN_SHARE, SPAN_TRACKS, Centreline
+
+    cal = Centreline()
+    assert cal._min_span_m() == 20.0  # no track seen yet: the parameter
+    cal._spans.extend([60.0] * SPAN_TRACKS + [9.0] * 3)  # clear air, a few tracks cut short by traffic
+    assert cal._min_span_m() == 20.0
+    cal._spans.extend([9.0] * 30)  # rain: every track spans 9 m
+    assert cal._min_span_m() == pytest.approx(SPAN_SHARE * 9.0)
