@@ -36,7 +36,8 @@ MOVEMENT_DEG = 10.0  # [deg] straight drives this close in direction are one mov
 PATH_POINTS = 16  # positions kept per straight drive, for the model's prediction of its line (_disagreement_deg)
 STRAIGHT_MAX_CURVED = 0.2  # share of recent tracks that may curve (lane changes) on a straight road
 # rain (or fog) shortens every return's reach, and with it every track: a track need span only this share of
-# what most recent moving tracks span (their upper quartile) where that is less than min_track_span_m
+# what the longest recent moving tracks span (their top decile) where that is less than min_track_span_m (the
+# upper quartile dipped to 12 m early on an S-curve, whose first tracks are cut short by the view)
 SPAN_SHARE = 0.8
 SPAN_TRACKS = 8  # moving tracks seen before their spans are judged
 SURFACE_WINDOW_M = 30.0  # [m] along the road: the surface is a local model of the station's neighbourhood
@@ -182,11 +183,11 @@ class Centreline:
         return self._estimate(fr, events)
 
     def _min_span_m(self) -> float:
-        """The span a fitted track needs: min_track_span_m, or SPAN_SHARE of what most recent moving tracks
-        span where the sensor's reach is shorter (heavy rain: returns end at ~32 m, tracks span 8-10 m)."""
+        """The span a fitted track needs: min_track_span_m, or SPAN_SHARE of what the longest recent moving
+        tracks span where the sensor's reach is shorter (heavy rain: returns end at ~32 m, tracks span 8-10 m)."""
         if len(self._spans) < SPAN_TRACKS:
             return self.params.min_track_span_m
-        return min(self.params.min_track_span_m, SPAN_SHARE * float(np.percentile(self._spans, 75)))
+        return min(self.params.min_track_span_m, SPAN_SHARE * float(np.percentile(self._spans, 90)))
 
     def _finish_vehicle(self, trk, events: list[str]) -> bool:
         """Per-vehicle direction and road-model input of one finished track; True when the model took it."""

@@ -110,7 +110,17 @@ def test_the_span_a_track_needs_follows_the_sensors_reach_only_below_the_paramet
 
     cal = Centreline()
     assert cal._min_span_m() == 20.0  # no track seen yet: the parameter
-    cal._spans.extend([60.0] * SPAN_TRACKS + [9.0] * 3)  # clear air, a few tracks cut short by traffic
+    cal._spans.extend([60.0] * SPAN_TRACKS + [12.0] * 8)  # clear air, many tracks cut short by the view
     assert cal._min_span_m() == 20.0
     cal._spans.extend([9.0] * 30)  # rain: every track spans 9 m
     assert cal._min_span_m() == pytest.approx(SPAN_SHARE * 9.0)
+
+
+@pytest.mark.parametrize(("height_m", "offset_m", "sign"), [(15.0, -22.0, 1.0), (3.0, 25.0, -1.0)])
+def test_the_issues_mount_envelope_holds_on_a_straight_road(height_m, offset_m, sign):
+    # the mounts plan's corners of issue 8's envelope: a 15 m pole across the road (the reference lane the
+    # farthest) and a 3 m pole 25 m out, mis-mounted by roll 10, pitch 15, yaw 60 deg either way
+    angles = {"mount.roll_deg": 10.0 * sign, "mount.pitch_deg": 15.0 * sign, "mount.yaw_deg": 60.0 * sign}
+    r = shared_run(plan_cell("mounts", {"mount.height_m": height_m, "mount.offset_m": offset_m, **angles}),
+                   ("centreline",))["centreline"]
+    assert r["ready"] and r["err_deg"] <= 0.05, r
