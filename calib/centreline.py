@@ -74,7 +74,8 @@ class Centreline:
         self._was_trusted = False  # a fit has rested on road_min_gen_tracks trajectories since the restart
         self._trajectories: deque = deque(maxlen=5)
         self._bends: deque = deque(maxlen=15)  # curvature sign of recent tracks (0 = straight)
-        self._spans: deque = deque(maxlen=30)  # [m] spans of recent moving tracks (`_min_span_m`)
+        # [m] spans of recent moving tracks (`_min_span_m`); kept through a restart: a knock leaves the reach
+        self._spans: deque = deque(maxlen=30)
         self._R = np.eye(3)
         self._has_estimate = False
 

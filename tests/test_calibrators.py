@@ -98,7 +98,7 @@ def test_heavy_rain_shortens_every_track_and_the_road_is_still_found():
     # 10 mm/h: extinction 0.01 * 10^0.6 = 0.040 /m, so an OS1-64's returns end at ~32 m (L e^(alpha L) =
     # its clear-air reach); below ~14 m its lowest beam misses the vehicles' sides, and every track spans
     # 8-10 m, short of min_track_span_m = 20: in 40 s the faults plan's rain cell fitted no vehicle. Spans
-    # judged against what most tracks span, the same vehicles give the issue's 0.05 deg
+    # judged against what the longest recent tracks span, the same vehicles give the issue's 0.05 deg
     scenario = with_overrides(load_scenario(catalogue_dir() / "straight.toml"), seed=1, duration_s=40.0,
                               **{"sensor.rain_rate_mm_h": 10.0, "output.rrd": False})
     r = shared_run(scenario, ("centreline",))["centreline"]
