@@ -211,7 +211,8 @@ def reference_cast(triangles: np.ndarray, origins: np.ndarray, dirs: np.ndarray,
             q = np.cross(s, e1[None])
             v = np.sum(d * q, axis=2) * inv
             t = np.sum(e2[None] * q, axis=2) * inv
-        ok = (np.abs(det) > 1e-12) & (u >= 0) & (v >= 0) & (u + v <= 1) & (t > 0)
+            # a ray parallel to a triangle (det 0) has u, v of opposite infinities: u + v is nan there
+            ok = (np.abs(det) > 1e-12) & (u >= 0) & (v >= 0) & (u + v <= 1) & (t > 0)
         t = np.where(ok, t, np.inf)
         j = np.argmin(t, axis=1)
         t_min = t[np.arange(len(t)), j]
