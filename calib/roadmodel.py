@@ -14,9 +14,13 @@ whose curvature changes across the road (1/(R - l)) while their tangents on the 
 station agree. The terms in
 s0 are curvatures that jump at s0, its place searched: k changes sign there (an S-curve's inflection),
 max(s - s0, 0)² starts there (a straight road entering a bend, straight up to s0) and max(s0 - s, 0)² ends
-there (a bend's exit). a1 is the slope of every lane at s = 0, the station. Approaching and leaving halves
-of a track broken by the blind zone under the sensor each constrain the shape, so the tangent is
-interpolated across that zone, not extrapolated from one side. Trajectories that do not follow the shared shape (a lane change, a turn, a
+there (a bend's exit). Where they are the shape's only curvature, their squares are bent onto circles
+(`_arc`): of each side's curvature, tangent to the road's direction at s0, each lane's its own
+(`_lane_arcs`), refitted until the curvatures agree; a parabola is a circle's offset only near its
+tangent point, and a bend's tangent carried across the blind zone from its arc's positions 20-50 m out
+turned by 0.2-0.4° on a 200 m bend. a1 is the slope of every lane at s = 0, the station. Approaching and
+leaving halves of a track broken by the blind zone under the sensor each constrain the shape, so the
+tangent is interpolated across that zone, not extrapolated from one side. Trajectories that do not follow the shared shape (a lane change, a turn, a
 different movement at a junction) have a large residual and are left out (`fit`).
 """
 
@@ -28,6 +32,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from calib.frame import cross3
+
+_NO_ARC = (0.0, 0.0, 0.0, 0.0)  # `_jump_design`'s kappa: parabolas
 
 
 @dataclass(frozen=True)
@@ -48,6 +54,7 @@ class RoadFit:
     s0: float = 0.0
     window_m: float = 50.0
     columns: tuple[int, ...] = (0,)  # the basis columns the shape uses (`_design`)
+    kappa: tuple[float, ...] = (0.0, 0.0, 0.0, 0.0)  # the jump's arcs (`_jump_design`)
 
     def sigma_deg(self, noise_floor_m: float = 0.04) -> float:
         """1-sigma of the tangent's angle, degrees: the fit's own (cluster-robust) plus what a residual
@@ -55,19 +62,23 @@ class RoadFit:
         excess = np.sqrt(max(self.residual_m**2 - noise_floor_m**2, 0.0))
         return float(np.degrees(np.hypot(self.slope_sigma_rad, excess / (0.5 * self.window_m))))
 
+    @property
+    def shape(self) -> tuple:
+        """(coef, s0, kappa): what `_own_offset` needs."""
+        return self.coef, self.s0, self.kappa
+
     def offset(self, points: np.ndarray) -> np.ndarray:
         """(m,) lateral offsets, metres, of points (m, 3) from the fitted shape through the station's
         normal line (the shape clamped to the fitted window)."""
         s = np.clip(points @ self.x, -self.window_m, self.window_m)
-        lb = points @ self.y
-        return lb - _design(s, lb, self.s0) @ self.coef
+        l = points @ self.y
+        return l - _design(s, _own_offset(s, l, self.shape), self.s0, self.kappa) @ self.coef
 
     def heading(self, points: np.ndarray) -> np.ndarray:
         """(m, 3) unit in-plane travel directions of the fitted shape at points (m, 3) sensor frame
         (along-road positions clamped to the fitted window; folded onto the tangent's sense)."""
         s = np.clip(points @ self.x, -self.window_m, self.window_m)
-        lb = points @ self.y
-        D = _design_slope(s, lb, self.s0)
+        D = _design_slope(s, _own_offset(s, points @ self.y, self.shape), self.s0, self.kappa)
         t = self.x[None, :] + (D @ self.coef)[:, None] * self.y[None, :]
         return t / np.linalg.norm(t, axis=1, keepdims=True)
 
@@ -138,62 +149,140 @@ def _merged(tracks, groups: list[list[int]], keep: np.ndarray) -> list[tuple[np.
     return [_merge(tracks, g) for g, k in zip(groups, keep) if k]
 
 
-def _lane_offset(s: np.ndarray, l: np.ndarray) -> float:
-    """A trajectory's l̄: its lateral offset where it comes nearest the station. Its mean would add the
-    bend's sagitta over the stretch seen (metres on a tight bend, of opposite sign on an S-curve's sides)."""
-    return float(l[np.argmin(np.abs(s))])
+def _lane_offset(s: np.ndarray, l: np.ndarray, shape: tuple | None = None) -> float:
+    """A trajectory's l̄: its lateral offset where it comes nearest the station (`_own_offset` there). Its
+    mean would add the bend's sagitta over the stretch seen (metres on a tight bend, of opposite sign on an
+    S-curve's sides)."""
+    i = int(np.argmin(np.abs(s)))
+    return float(_own_offset(s[i:i + 1], l[i:i + 1], shape)[0])
 
 
-def _residuals(tracks: list[tuple[np.ndarray, np.ndarray]], coef: np.ndarray, s0: float) -> np.ndarray:
+def _own_offset(s: np.ndarray, l: np.ndarray, shape: tuple | None) -> np.ndarray:
+    """(m,) the l̄ of positions (s, l) (m,): where `shape` (coef, s0, kappa) bends the jump onto arcs, whose
+    curvature is a lane's own (`_lane_arcs`), each position's lane's offset from the shape (l less the
+    shape there, for that lane: a fixed point, three steps from l; the shape moves by κ l̄ of its sagitta
+    per metre of l̄); else l itself (the sagitta up to where a track comes nearest the station: 1 m 20 m
+    from it on a 200 m bend, 2 % of the curvature)."""
+    if shape is None or shape[2] == _NO_ARC:
+        return l
+    coef, s0, kappa = shape
+    lb = l
+    for _ in range(3):
+        lb = l - _design(s, lb, s0, kappa) @ coef
+    return lb
+
+
+def _residuals(tracks: list[tuple[np.ndarray, np.ndarray]], coef: np.ndarray, s0: float,
+               kappa: tuple = _NO_ARC) -> np.ndarray:
     """Lateral residuals of all tracks [(s, l)] from the shape, concatenated (their own offsets not
     removed)."""
     S = np.concatenate([s for s, _ in tracks])
-    Lb = np.concatenate([np.full(s.size, _lane_offset(s, l)) for s, l in tracks])
-    return np.concatenate([l for _, l in tracks]) - _design(S, Lb, s0) @ coef
+    Lb = np.concatenate([np.full(s.size, _lane_offset(s, l, (coef, s0, kappa))) for s, l in tracks])
+    return np.concatenate([l for _, l in tracks]) - _design(S, Lb, s0, kappa) @ coef
 
 
-def _group_rms(tracks: list[tuple[np.ndarray, np.ndarray]], coef: np.ndarray, s0: float) -> np.ndarray:
+def _group_rms(tracks: list[tuple[np.ndarray, np.ndarray]], coef: np.ndarray, s0: float,
+               kappa: tuple = _NO_ARC) -> np.ndarray:
     """(k,) RMS residual of each track [(s, l)] from the shape, its own offset removed."""
     sizes = np.array([s.size for s, _ in tracks])
     owner = np.repeat(np.arange(sizes.size), sizes)
-    r = _residuals(tracks, coef, s0)
+    r = _residuals(tracks, coef, s0, kappa)
     r -= (np.bincount(owner, r) / sizes)[owner]
     return np.sqrt(np.bincount(owner, r * r) / sizes)
 
 
-def _design(s: np.ndarray, lbar: np.ndarray, s0: float = 0.0) -> np.ndarray:
+def _design(s: np.ndarray, lbar: np.ndarray, s0: float = 0.0, kappa: tuple = _NO_ARC) -> np.ndarray:
     """(n, 12) basis columns of the shape at along-road s (n,) metres for trajectories of mean offset lbar;
-    s0 : where the curvature may jump (an inflection, a bend's entry or exit), metres along the road."""
+    s0 : where the curvature may jump (an inflection, a bend's entry or exit), metres along the road;
+    kappa : the arcs beside the jump (`_jump_design`)."""
     s2 = s * s
     s3 = s2 * s
     D = np.empty((s.size, 12))
     D[:, 0], D[:, 1], D[:, 2], D[:, 5], D[:, 6], D[:, 7] = s, s2, lbar * s2, s3, lbar * s3, s2 * s2
-    D[:, _KINK] = _jump_design(s, lbar, s0)
+    D[:, _KINK] = _jump_design(s, lbar, s0, kappa)
     return D
 
 
-def _jump_design(s: np.ndarray, lbar: np.ndarray, s0) -> np.ndarray:
+def _arc(u: np.ndarray, k: np.ndarray, tilt) -> np.ndarray:
+    """≈ u²: 2 / |k| times the offset across the frame's x of a circle of curvature k from its tangent at
+    u = 0, where it runs at the angle `tilt` (radians) to x, u metres along x (u² exactly at k = 0, tilt 0).
+    A parabola k u² / 2 is a circle's offset only near its tangent point: 25-50 m from it on a 200 m bend
+    the parabola through the arc's positions turns 0.4° from its tangent at the point (an exit's station,
+    seen from one side), and a circle tangent to x there, not to the road's direction at the exit (0.03 rad
+    6 m past the station), 0.07°."""
+    K, a = np.maximum(np.abs(k), 1e-9), np.sign(k) * tilt  # k < 0: the mirror image of |k|'s circle
+    sa, ca = np.sin(a), np.cos(a)
+    p = K * u + sa
+    y = u * (K * u + 2.0 * sa) / (ca + np.sqrt(1.0 - np.minimum(p * p, _ARC_MAX)))  # from the tangent point
+    return 2.0 / K * (y - u * np.tan(a))
+
+
+def _arc_slope(u: np.ndarray, k: np.ndarray, tilt) -> np.ndarray:
+    """d/du of `_arc`."""
+    K, a = np.maximum(np.abs(k), 1e-9), np.sign(k) * tilt
+    p = K * u + np.sin(a)
+    return 2.0 / K * (p / np.sqrt(1.0 - np.minimum(p * p, _ARC_MAX)) - np.tan(a))
+
+
+def _lane_arcs(s: np.ndarray, lbar: np.ndarray, s0, kappa: tuple):
+    """The arcs beside the jump as a lane of offset lbar drives them (kappa = (κ before, κ after, the slope
+    at s0, l_ref): the curvatures of the lane l̄ = l_ref, `_arc_curvatures`): (before, after, their
+    curvatures, their amplitudes, tilt). Lanes are parallel curves: a lane d = l̄ - l_ref to the left of
+    one of curvature κ has κ / (1 - κ d) and leaves it on the normal at s0 (tilted from the frame's by the
+    road's angle to x, `tilt`), l̄ sin(tilt) earlier along x than the line through the sensor's foot; its
+    offset from its tangent is 1 / (1 - κ d) times as large for the same coefficient. l_ref, the lanes'
+    middle, is the lane whose curvatures kappa holds (for the one-sided arcs `_arcs_alone` allows any lane
+    would do; an S-curve's two bends would be alike about it, not about the sensor's foot 10 m off, whose
+    bends are of R + 10 and R - 10). Broadcast over s, lbar, s0."""
+    kb, ka, slope0, l_ref = kappa
+    tilt = float(np.arctan(slope0))
+    v = s - (s0 - lbar * np.sin(tilt))
+    fb = 1.0 / np.maximum(1.0 - kb * (lbar - l_ref), 0.2)
+    fa = 1.0 / np.maximum(1.0 - ka * (lbar - l_ref), 0.2)
+    return np.maximum(-v, 0.0), np.maximum(v, 0.0), kb * fb, ka * fa, fb, fa, tilt
+
+
+def _jump_design(s: np.ndarray, lbar: np.ndarray, s0, kappa: tuple = _NO_ARC) -> np.ndarray:
     """(..., 6) the `_design` columns that carry s0 (`_KINK`, in its order), for s, lbar and s0 broadcast
-    against each other: s (n,), s0 a float → (n, 6); s (n, 1), s0 (G,) → (n, G, 6), a column per place."""
-    k = (s - s0) * np.abs(s - s0)
-    up = np.maximum(s - s0, 0.0) ** 2  # a curvature beyond s0 only: a straight road entering a bend
-    down = np.maximum(s0 - s, 0.0) ** 2  # before s0 only: a bend's exit onto a straight
+    against each other: s (n,), s0 a float → (n, 6); s (n, 1), s0 (G,) → (n, G, 6), a column per place.
+    Each side's columns are circles of that side's curvature in kappa (from the previous fit: a
+    coefficient c makes a curvature 2 c; `_lane_arcs`), not parabolas."""
+    before, after, kb, ka, fb, fa, tilt = _lane_arcs(s, lbar, s0, kappa)
+    up = fa * _arc(after, ka, tilt)  # a curvature beyond s0 only: a straight road entering a bend
+    down = fb * _arc(before, kb, -tilt)  # before s0 only (walked backwards from s0: at -tilt): an exit
+    k = up - down  # the curvature changes sign at s0
     return np.stack([k, lbar * k, up, lbar * up, down, lbar * down], axis=-1)
 
 
-def _design_slope(s: np.ndarray, lbar: np.ndarray, s0: float = 0.0) -> np.ndarray:
+def _design_slope(s: np.ndarray, lbar: np.ndarray, s0: float = 0.0, kappa: tuple = _NO_ARC) -> np.ndarray:
     """(n, 12) d/ds of each `_design` column."""
-    a = np.abs(s - s0)
-    up = 2.0 * np.maximum(s - s0, 0.0)
-    down = -2.0 * np.maximum(s0 - s, 0.0)
-    return np.column_stack([np.ones_like(s), 2 * s, 2 * lbar * s, 2 * a, 2 * lbar * a, 3 * s * s,
+    before, after, kb, ka, fb, fa, tilt = _lane_arcs(s, lbar, s0, kappa)
+    up = fa * _arc_slope(after, ka, tilt)
+    down = -fb * _arc_slope(before, kb, -tilt)
+    k = up - down
+    return np.column_stack([np.ones_like(s), 2 * s, 2 * lbar * s, k, lbar * k, 3 * s * s,
                             3 * lbar * s * s, 4 * s**3, up, lbar * up, down, lbar * down])
 
 
-def _slope_row(lbar: float, s0: float) -> np.ndarray:
+def _slope_row(lbar: float, s0: float, kappa: tuple = _NO_ARC) -> np.ndarray:
     """(12,) d/ds of each basis column at s = 0 for a lane of offset lbar (`_design_slope` at one point)."""
-    a, up, down = 2.0 * abs(s0), 2.0 * max(-s0, 0.0), -2.0 * max(s0, 0.0)
-    return np.array([1.0, 0.0, 0.0, a, a * lbar, 0.0, 0.0, 0.0, up, up * lbar, down, down * lbar])
+    return _design_slope(np.zeros(1), np.full(1, lbar), s0, kappa)[0]
+
+
+def _arcs_alone(cols) -> bool:
+    """The shape `cols` is a line on one side of the jump and a curvature on the other (a bend's entry or
+    exit), and nothing else curves: the side seen beyond the blind zone only is extrapolated across it,
+    on its arc. With curvature on both sides (an S-curve, s² beside the jump) the parabolas stay: their
+    offsets' error is alike on both sides, and arcs there measured worse on the catalogue's S-curve
+    (0.031 -> 0.144°, the jump's place 0.25 m nearer the station; not understood)."""
+    return (8 in cols) != (10 in cols) and not any(c in (1, 2, 3, 4) + _GLOBAL_HIGH for c in cols)
+
+
+def _arc_curvatures(coef: np.ndarray, s0: float, l_ref: float) -> tuple[float, float, float, float]:
+    """The `kappa` of a fit (coef (12,), s0) whose arcs were those of the lane l_ref: the curvature before
+    s0 and after it of that lane (2 c of the jump's columns acting there), the slope at s0, and l_ref."""
+    slope0 = coef[0] + 2.0 * coef[1] * s0 + 3.0 * coef[5] * s0**2 + 4.0 * coef[7] * s0**3
+    return 2.0 * (coef[10] - coef[3]), 2.0 * (coef[8] + coef[3]), float(slope0), float(l_ref)
 
 
 def _ill_conditioned(M: np.ndarray):
@@ -204,6 +293,8 @@ def _ill_conditioned(M: np.ndarray):
 
 
 _KINK = (3, 4, 8, 9, 10, 11)  # the columns that carry s0
+_ARC_MAX = 0.9  # (k u)² beyond which `_arc` stops bending (72° round a circle: no road in a window does)
+ARC_ITERATIONS = 4  # refits with the jump's arcs bent to the last fit's curvatures (`RoadModel._fit_once`)
 _ACROSS = (2, 4, 6, 9, 11)  # the columns that vary with a lane's offset
 # s³ and s⁴ bend both sides of the station: beside a kink they carry one side's shape across the blind
 # zone into the other
@@ -343,7 +434,7 @@ class RoadModel:
     def _near_field_unseen(self, x: np.ndarray, normal: np.ndarray, reach_m: float) -> bool:
         """No kept trajectory has a position within reach_m of the station along the road."""
         coords, _ = self._frame_coords(x, normal)
-        return all(np.min(np.abs(s)) > reach_m for s, _, _ in coords if s.size)
+        return all(np.min(np.abs(s)) > reach_m for s, *_ in coords if s.size)
 
     def tangent_spread_deg(self, fit: RoadFit, normal: np.ndarray, windows: tuple[float, ...] = (0.8, 1.4),
                            folds: int = 5) -> tuple[float, float]:
@@ -404,20 +495,35 @@ class RoadModel:
             if np.count_nonzero(new) < 3 or np.array_equal(new, keep):
                 break
             keep = new
-        res = self._solve(self._trimmed(_merged(sel, groups, keep), coef, s0), w)
+        # the jump's columns are parabolas until a fit says how curved its sides are; then circles of
+        # those curvatures, refitted until they agree; the trimming judges positions against the last
+        # (and each lane's offset from the last fit's arcs: `_own_offset`)
+        tracks = _merged(sel, groups, keep)
+        l_ref = float(np.median([_lane_offset(s, l) for s, l in tracks]))  # the lanes' middle
+        kappa, prior = _NO_ARC, None
+        for _ in range(ARC_ITERATIONS):
+            bent = _arc_curvatures(coef, s0, l_ref) if _arcs_alone(res[6]) else _NO_ARC
+            if np.allclose(bent, kappa, rtol=0.02, atol=1e-5) and (kappa == _NO_ARC or prior[2] != _NO_ARC):
+                break
+            prior, kappa = (coef, s0, kappa), bent
+            res = self._solve(tracks, w, kappa, prior)
+            if res is None:
+                return None
+            coef, s0 = res[0], res[4]
+        res = self._solve(self._trimmed(tracks, coef, s0, kappa), w, kappa, (coef, s0, kappa))
         if res is None:
             return None
         coef, slope, sigma, resid, s0, used, cols = res
         t = x + slope * y
         t /= np.linalg.norm(t)
-        return RoadFit(t, sigma, used, int(np.count_nonzero(~keep)), resid, x, y, coef, s0, w, cols)
+        return RoadFit(t, sigma, used, int(np.count_nonzero(~keep)), resid, x, y, coef, s0, w, cols, kappa)
 
-    def _trimmed(self, tracks, coef: np.ndarray, s0: float):
+    def _trimmed(self, tracks, coef: np.ndarray, s0: float, kappa: tuple = _NO_ARC):
         """tracks [(s, l)] without the positions off the shape by more than trim_sigmas robust sigmas (at least
         trim_floor_m): a truck's near side is its narrower cab's until its box's side is sampled, 5-9 cm off
         over the first metres of a far approach, and a few such ends tilt a straight's direction. A track
         keeps all its positions where fewer than 4 would remain."""
-        res = np.split(_residuals(tracks, coef, s0), np.cumsum([s.size for s, _ in tracks])[:-1])
+        res = np.split(_residuals(tracks, coef, s0, kappa), np.cumsum([s.size for s, _ in tracks])[:-1])
         res = [r - np.median(r) for r in res]
         sigma = 1.4826 * float(np.median(np.abs(np.concatenate(res))))
         limit = max(self.trim_sigmas * sigma, self.trim_floor_m)
@@ -427,7 +533,7 @@ class RoadModel:
             out.append((s[m], l[m]) if np.count_nonzero(m) >= 4 else (s, l))
         return out
 
-    def _solve(self, tracks, window_m: float):
+    def _solve(self, tracks, window_m: float, kappa: tuple = _NO_ARC, prior: tuple | None = None):
         """Least squares with per-trajectory offsets profiled out, over positions within window_m of the
         station: (coef (12,), slope at s = 0, its sigma, rms residual, s0, trajectories, columns used).
 
@@ -440,7 +546,7 @@ class RoadModel:
         station where that fits better for its terms (an inflection the blind zone hides)."""
         if len(tracks) < 3:
             return None
-        lbars = np.array([_lane_offset(s, l) for s, l in tracks])
+        lbars = np.array([_lane_offset(s, l, prior) for s, l in tracks])
         owner = np.concatenate([np.full(s.size, j) for j, (s, _) in enumerate(tracks)])
         S = np.concatenate([s for s, _ in tracks])
         Lb = lbars[owner]
@@ -452,11 +558,11 @@ class RoadModel:
         def centre(P: np.ndarray) -> np.ndarray:  # P (N, ...): each trajectory's rows less their mean
             return P - (np.add.reduceat(P, starts, axis=0) / counts.reshape(-1, *[1] * (P.ndim - 1)))[owner]
 
-        Phi = centre(_design(S, Lb, 0.0))
+        Phi = centre(_design(S, Lb, 0.0, kappa))
 
         def centred(s0: float) -> np.ndarray:
             P = Phi.copy()
-            P[:, _KINK] = centre(_jump_design(S, Lb, s0))  # only these depend on s0
+            P[:, _KINK] = centre(_jump_design(S, Lb, s0, kappa))  # only these depend on s0
             return P
 
         scale = np.maximum(np.abs(Phi).max(axis=0), 1e-12)  # columns span s .. s⁴: scale for conditioning
@@ -474,7 +580,7 @@ class RoadModel:
             kink = [j for j, c in enumerate(cols) if c in _KINK]
             fixed = [j for j, c in enumerate(cols) if c not in _KINK]
             F = Phi[:, [cols[j] for j in fixed]] / scale[[cols[j] for j in fixed]]  # (N, f)
-            jump = _jump_design(S[:, None], Lb[:, None], vs)[:, :, [_KINK.index(cols[j]) for j in kink]]
+            jump = _jump_design(S[:, None], Lb[:, None], vs, kappa)[:, :, [_KINK.index(cols[j]) for j in kink]]
             K = centre(jump) / scale[[cols[j] for j in kink]]  # (N, G, k)
             p = len(cols)
             M = np.empty((vs.size, p, p))
@@ -498,13 +604,22 @@ class RoadModel:
             """Where the curvature jumps (coarse grid, then finer): (s0, its fit, the tangent's spread over
             the places the data cannot tell from the best)."""
             def slope_of(coef: np.ndarray, v: float) -> float:
-                return float((_slope_row(lbar_mid, v)[cols] / scale[cols]) @ coef)
+                return float((_slope_row(lbar_mid, v, kappa)[cols] / scale[cols]) @ coef)
 
             grid = np.arange(-0.8 * window_m, 0.8 * window_m + 1e-9, 2.0)
             vals, coefs = grid_fits(grid, cols)
             v0 = float(grid[int(np.argmin(vals))])
             fine = np.arange(v0 - 2.0, v0 + 2.0 + 1e-9, 0.25)
-            v0 = float(fine[int(np.argmin(grid_fits(fine, cols)[0]))])
+            sse = grid_fits(fine, cols)[0]
+            k = int(np.argmin(sse))
+            v0 = float(fine[k])
+            if 0 < k < fine.size - 1 and np.all(np.isfinite(sse[k - 1:k + 2])):
+                # the parabola's vertex through the three around it: a quarter metre of the jump's place
+                # turns the tangent by 0.07° on a 100 m bend
+                lo, mid, hi = sse[k - 1:k + 2]
+                bend = lo - 2.0 * mid + hi
+                if bend > 0.0:
+                    v0 += 0.125 * (lo - hi) / bend
             res = self._ls(centred(v0) / scale, L, starts, cols)
             if res is None:
                 return None
@@ -600,10 +715,26 @@ class RoadModel:
                     and (found[1][2] @ found[1][2]) * (1.0 + 4.0 / n) ** added < best[2] @ best[2]):
                 s0, best, s0_spread = found
                 cols = trial
+        # a curvature on both sides of a jump (s² beside it) is the shape of one curvature before s0 and
+        # another after it (the same fit); where one of those is not significant, the road is straight on
+        # that side (a bend's entry or exit the stepwise entry took as s² and a sign change), and the
+        # other is the one `_jump_design` bends onto an arc
+        if 1 in cols and any(c in (3, 8, 10) for c in cols) and not any(c in (2, 4, 9, 11) for c in cols):
+            trial = [c for c in cols if c not in (1, 3, 8, 10)] + [8, 10]
+            res = self._ls(centred(s0) / scale, L, starts, trial) if len(trial) == len(cols) else None
+            if res is not None:
+                coef, cov, _ = res
+                t = np.abs(coef[-2:]) / np.sqrt(np.maximum(np.diag(cov)[-2:], 1e-300))
+                if t.min() < self.t_enter:
+                    side = trial[:-2] + [trial[-2 + int(np.argmax(t))]]
+                    found = place(side)
+                    if found is not None:
+                        s0, best, s0_spread = found
+                        cols = side
         coef_s, cov, r = best
         coef = np.zeros(Phi.shape[1])
         coef[cols] = coef_s / scale[cols]
-        g = _slope_row(lbar_mid, s0)[cols] / scale[cols]
+        g = _slope_row(lbar_mid, s0, kappa)[cols] / scale[cols]
         slope = float(g @ coef_s)
         # few trajectories: a cluster-robust variance from n clusters is itself uncertain (Student's t of
         # n - p degrees of freedom at 95 % over the normal's 1.96)

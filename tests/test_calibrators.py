@@ -19,7 +19,7 @@ FAMILIES = {  # name: (catalogue scenario, overrides, {calibrator: (final err_de
     "arc": ("arc", {"duration_s": 40.0}, {"wen2023": (0.24118, -0.24118), "centreline": (0.00482, -0.00468)}),
     "arc_inside": ("arc", {"duration_s": 40.0, "mount.offset_m": -13.0},
                    {"wen2023": (0.77585, 0.77585), "centreline": (0.03903, 0.03906)}),
-    "s_curve": ("s_curve", {"duration_s": 40.0}, {"wen2023": (16.05903, 16.05903), "centreline": (0.06382, -0.06382)}),
+    "s_curve": ("s_curve", {"duration_s": 40.0}, {"wen2023": (16.05903, 16.05903), "centreline": (0.07344, -0.0734)}),
     "two_way": ("two_way", {"duration_s": 30.0}, {"wen2023": (0.06769, 0.06769), "centreline": (0.00747, -0.00213)}),
     # an 8 % crest on a 100 m vertical curve centred on the station (the vertical plan's worst cell for a
     # plane through the window's ground: a parabola's mean slope is not its slope at the station)
@@ -29,7 +29,7 @@ FAMILIES = {  # name: (catalogue scenario, overrides, {calibrator: (final err_de
     # a 6 % banked bend, mount on the approach inside the 60 m run-in (the surface twists along the road)
     "banking_run_in": ("banked_curve", {"duration_s": 30.0, "road.lanes": 2, "road.crossfall_pct": 0.0,
                                         "mount.station_m": 80.0},
-                       {"wen2023": (3.81614, -1.78658), "centreline": (0.0529, -0.04893)}),
+                       {"wen2023": (3.81614, -1.78658), "centreline": (0.04463, -0.03972)}),
     # the same bend's exit, mount 19 m before the bend ends: its run-off starts 11 m before the station, in
     # the blind zone (constant bank on one side, linear on the other; one twist through both left the tilt
     # 0.37 deg off, the cubic cross slope 0.12: the final error less its yaw part)
@@ -39,7 +39,7 @@ FAMILIES = {  # name: (catalogue scenario, overrides, {calibrator: (final err_de
     # a T junction whose first fitted vehicles are crossing traffic: the bootstrap must end on the road the
     # sensor stands beside, not the crossing one 90 deg away (0.029 -> 0.050 when the nearest road had to be
     # seen as often as the crossing one before it replaces it: 15 vehicles fitted on it instead of 20)
-    "tee": ("tee", {}, {"wen2023": (33.5827, 33.5827), "centreline": (0.04953, 0.04953)}),
+    "tee": ("tee", {}, {"wen2023": (33.5827, 33.5827), "centreline": (0.02815, 0.02815)}),
     "yaw40": ("straight", {"duration_s": 30.0, "mount.yaw_deg": 40.0, "mount.pitch_deg": 10.0, "mount.roll_deg": -6.0},
               {"wen2023": (0.20535, 0.03636), "centreline": (0.00295, 0.0024)}),
 }

@@ -10,6 +10,7 @@ from calib.roadmodel import (
     _ACROSS,
     RoadFit,
     RoadModel,
+    _arc,
     _design,
     _design_slope,
     _join_across_station,
@@ -45,13 +46,14 @@ SPEED_MPS = 20.0
 
 
 def _fill(model, heading, rng, lanes=(5.0, 8.5), n=30, blind_m=14.0, mount_deg=0.0, headway_s=3.0,
-          reach_m=70.0, beyond=True):
+          reach_m=70.0, beyond=True, wander_m=0.02, centre_m=0.0):
     """Tracks broken by the blind zone: approaching and leaving halves are separate trajectories (vehicle k
-    passes the station at k · headway_s, at SPEED_MPS), seen out to reach_m; beyond=False: the approach only."""
+    passes the station at k · headway_s, at SPEED_MPS), seen out to reach_m; beyond=False: the approach only.
+    heading is the road's centre line's, centre_m left of the sensor's foot; lanes are offsets from it."""
     s_full = np.arange(-reach_m, reach_m, 2.5)
     R = _rotz(mount_deg)
     for k in range(n):
-        p = _lane(heading, lanes[k % len(lanes)], s_full, rng)
+        p = _lane(heading, lanes[k % len(lanes)], s_full, rng, wander_m) + [0.0, centre_m, 0.0]
         t = k * headway_s + s_full / SPEED_MPS
         for half in (s_full < -blind_m, s_full > blind_m)[:2 if beyond else 1]:
             model.add(p[half] @ R.T, t[half])
@@ -80,7 +82,8 @@ def test_s_curve_inflection_off_the_station_is_found_in_the_blind_zone():
     rng = np.random.default_rng(2)
     model = RoadModel()
     s0, R = 3.0, 250.0
-    _fill(model, lambda s: (np.minimum(s, s0) - np.maximum(s - s0, 0.0)) / R - 0.0, rng)
+    _fill(model, lambda s: (np.minimum(s, s0) - np.maximum(s - s0, 0.0)) / R - 0.0, rng, lanes=(-1.75, 1.75),
+          centre_m=6.75)  # the bends are alike about the road's centre line, 6.75 m out
     fit = model.fit(_rotz(1.0) @ X, UP)
     truth_heading = 0.0  # heading(0) = 0 by construction
     err = abs(np.degrees(np.arctan2(fit.tangent[1], fit.tangent[0])) - truth_heading)
@@ -148,13 +151,15 @@ def test_positions_off_the_shape_at_a_far_approach_are_trimmed():
 
 
 def test_lanes_of_an_s_curve_keep_its_inflection_in_place():
-    # two opposite 250 m bends meeting at the station, lanes 5 and 8.5 m out drawn as parallel curves (the
-    # inner lane of each bend the tighter: both by κ² l), nothing seen within 12 m. Without lbar s² beside
-    # the jump, and with a lane's mean offset (its sagitta of opposite sign on the two sides) as its l̄,
-    # the jump moved 0.75 m to take up the lanes' curvatures and the tangent ended 0.12 deg off
+    # two opposite 250 m bends of the road's centre line meeting at the station, lanes 5 and 8.5 m out
+    # drawn as parallel curves 1.75 m either side of it (the inner lane of each bend the tighter: by κ² l),
+    # nothing seen within 12 m. Without lbar s² beside the jump, and with a lane's mean offset (its sagitta
+    # of opposite sign on the two sides) as its l̄, the jump moved 0.75 m to take up the lanes' curvatures
+    # and the tangent ended 0.12 deg off
     rng = np.random.default_rng(2)
     model = RoadModel()
-    _fill(model, lambda s: (np.minimum(s, 0.0) - np.maximum(s, 0.0)) / 250.0, rng, blind_m=12.0)
+    _fill(model, lambda s: (np.minimum(s, 0.0) - np.maximum(s, 0.0)) / 250.0, rng, lanes=(-1.75, 1.75),
+          blind_m=12.0, centre_m=6.75)
     fit = model.fit(_rotz(1.0) @ X, UP)
     assert abs(fit.s0) <= 0.5
     assert abs(np.degrees(np.arctan2(fit.tangent[1], fit.tangent[0]))) < 0.06  # heading(0) = 0 (0.04)
@@ -359,12 +364,47 @@ def test_a_term_across_the_road_enters_only_beside_its_own():
     assert {1, 3, 8, 10} & set(fit.columns)  # the road bends (s², or curvatures about s0)
 
 
+@pytest.mark.parametrize("kappa", [(0.0, 0.0, 0.0, 0.0), (1 / 150.0, -1 / 220.0, 0.03, 7.0), (-1 / 90.0, 0.0, -0.05, 0.0)])
 @pytest.mark.parametrize("s0", [-7.0, 0.0, 4.5])
-def test_the_basis_slopes_are_the_basis_derivatives(s0):
-    # heading() and the tangent at the station use the analytic slopes: they must be d/ds of the columns
+def test_the_basis_slopes_are_the_basis_derivatives(s0, kappa):
+    # heading() and the tangent at the station use the analytic slopes: they must be d/ds of the columns,
+    # parabolas or arcs (curvatures before and after s0, the road's slope there)
     s = np.array([-30.0, -5.0, 0.0, 3.0, 12.0, 40.0])
     lbar = np.full(s.size, 6.5)
     h = 1e-5
-    numeric = (_design(s + h, lbar, s0) - _design(s - h, lbar, s0)) / (2 * h)
-    assert np.allclose(_design_slope(s, lbar, s0), numeric, atol=1e-4)
-    assert np.allclose(_slope_row(6.5, s0), _design_slope(np.zeros(1), np.full(1, 6.5), s0)[0])
+    numeric = (_design(s + h, lbar, s0, kappa) - _design(s - h, lbar, s0, kappa)) / (2 * h)
+    assert np.allclose(_design_slope(s, lbar, s0, kappa), numeric, atol=1e-4)
+    assert np.allclose(_slope_row(6.5, s0, kappa), _design_slope(np.zeros(1), np.full(1, 6.5), s0, kappa)[0])
+
+
+@pytest.mark.parametrize("k", [1 / 150.0, -1 / 80.0])
+@pytest.mark.parametrize("tilt", [0.0, 0.04, -0.03])
+def test_arc_columns_are_circles_tangent_to_the_road_at_the_jump(k, tilt):
+    # a circle of curvature k leaving u = 0 at the angle tilt to x: its offset from that tangent line u
+    # metres along x is k / 2 times the column, to the micrometre 60 m round it; u² where k = 0
+    sig = np.linspace(0.0, 60.0, 61)  # arc length
+    x = (np.sin(tilt + k * sig) - np.sin(tilt)) / k
+    y = (np.cos(tilt) - np.cos(tilt + k * sig)) / k
+    np.testing.assert_allclose(0.5 * k * _arc(x, k, tilt), y - x * np.tan(tilt), atol=1e-6)
+    np.testing.assert_allclose(_arc(x, 0.0, 0.0), x * x, rtol=1e-12)
+
+
+@pytest.mark.parametrize("radius_m, s0_m", [(200.0, 6.0), (-200.0, 6.0), (200.0, -6.0), (-200.0, -6.0)])
+def test_a_bend_seen_on_one_side_of_the_station_is_extrapolated_on_its_circle(radius_m, s0_m):
+    # the station 6 m inside a 200 m bend that ends (s0 > 0, an exit) or starts (s0 < 0, an entry) 6 m
+    # past it, nothing seen within 20 m: the tangent is the arc's, carried 26 m past its data. A parabola
+    # through the arc's positions turns 0.22-0.39° from the circle's tangent there (these data, over
+    # seeds); the circle tangent to the straight's direction at s0 misses by its noise (5 mm wander:
+    # 0.001-0.04° over seeds 1-5)
+    rng = np.random.default_rng(1)
+    model = RoadModel()
+    R = radius_m
+    if s0_m > 0:  # the bend until s0, then straight; heading 0 at the station
+        heading = lambda s: np.minimum(s, s0_m) / R
+    else:  # straight until s0, then the bend
+        heading = lambda s: np.maximum(s, s0_m) / R
+    _fill(model, heading, rng, n=20, blind_m=20.0, mount_deg=3.0, wander_m=0.005)
+    fit = model.fit(_rotz(3.5) @ X, UP)
+    err = np.degrees(np.arctan2(fit.tangent[1], fit.tangent[0])) - 3.0
+    assert abs(err) < 0.05
+    assert fit.s0 == pytest.approx(s0_m, abs=0.3)
