@@ -14,11 +14,11 @@ whose curvature changes across the road (1/(R - l)) while their tangents on the 
 station agree. The terms in
 s0 are curvatures that jump at s0, its place searched: k changes sign there (an S-curve's inflection),
 max(s - s0, 0)² starts there (a straight road entering a bend, straight up to s0) and max(s0 - s, 0)² ends
-there (a bend's exit). Where they are the shape's only curvature, their squares are bent onto circles
-(`_arc`): of each side's curvature, tangent to the road's direction at s0, each lane's its own
-(`_lane_arcs`), refitted until the curvatures agree; a parabola is a circle's offset only near its
-tangent point, and a bend's tangent carried across the blind zone from its arc's positions 20-50 m out
-turned by 0.2-0.4° on a 200 m bend. a1 is the slope of every lane at s = 0, the station. Approaching and
+there (a bend's exit). Where one side of s0 curves and nothing else does (`_arcs_alone`), that side's
+square is bent onto a circle (`_arc`): of its fitted curvature, tangent to the road's direction at s0, each
+lane's its own (`_lane_arcs`), refitted until the curvatures agree; a parabola is a circle's offset only
+near its tangent point, and a bend's tangent carried across the blind zone from its arc's positions 20-50 m
+out turned by 0.2-0.4° on a 200 m bend. a1 is the slope of every lane at s = 0, the station. Approaching and
 leaving halves of a track broken by the blind zone under the sensor each constrain the shape, so the
 tangent is interpolated across that zone, not extrapolated from one side. Trajectories that do not follow the shared shape (a lane change, a turn, a
 different movement at a junction) have a large residual and are left out (`fit`).
