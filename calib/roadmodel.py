@@ -14,7 +14,7 @@ whose curvature changes across the road (1/(R - l)) while their tangents on the 
 station agree. The terms in
 s0 are curvatures that jump at s0, its place searched: k changes sign there (an S-curve's inflection),
 max(s - s0, 0)² starts there (a straight road entering a bend, straight up to s0) and max(s0 - s, 0)² ends
-there (a bend's exit). Where one side of s0 curves and nothing else does (`_arcs_alone`), that side's
+there (a bend's exit). Where one side of s0 curves and nothing else does (`_one_sided_bend`), that side's
 square is bent onto a circle (`_arc`): of its fitted curvature, tangent to the road's direction at s0, each
 lane's its own (`_lane_arcs`), refitted until the curvatures agree; a parabola is a circle's offset only
 near its tangent point, and a bend's tangent carried across the blind zone from its arc's positions 20-50 m
@@ -231,7 +231,7 @@ def _lane_arcs(s: np.ndarray, lbar: np.ndarray, s0, kappa: tuple):
     one of curvature κ has κ / (1 - κ d) and leaves it on the normal at s0 (tilted from the frame's by the
     road's angle to x, `tilt`), l̄ sin(tilt) earlier along x than the line through the sensor's foot; its
     offset from its tangent is 1 / (1 - κ d) times as large for the same coefficient. l_ref, the lanes'
-    middle, is the lane whose curvatures kappa holds (for the one-sided arcs `_arcs_alone` allows any lane
+    middle, is the lane whose curvatures kappa holds (for the one-sided arcs `_one_sided_bend` allows any lane
     would do; an S-curve's two bends would be alike about it, not about the sensor's foot 10 m off, whose
     bends are of R + 10 and R - 10). Broadcast over s, lbar, s0."""
     kb, ka, slope0, l_ref = kappa
@@ -269,7 +269,7 @@ def _slope_row(lbar: float, s0: float, kappa: tuple = _NO_ARC) -> np.ndarray:
     return _design_slope(np.zeros(1), np.full(1, lbar), s0, kappa)[0]
 
 
-def _arcs_alone(cols) -> bool:
+def _one_sided_bend(cols) -> bool:
     """The shape `cols` is a line on one side of the jump and a curvature on the other (a bend's entry or
     exit), and nothing else curves: the side seen beyond the blind zone only is extrapolated across it,
     on its arc. With curvature on both sides (an S-curve, s² beside the jump) the parabolas stay: their
@@ -280,9 +280,9 @@ def _arcs_alone(cols) -> bool:
 
 def _arc_curvatures(coef: np.ndarray, s0: float, l_ref: float) -> tuple[float, float, float, float]:
     """The `kappa` of a fit (coef (12,), s0) whose arcs were those of the lane l_ref: the curvature before
-    s0 and after it of that lane (2 c of the jump's columns acting there), the slope at s0, and l_ref."""
-    slope0 = coef[0] + 2.0 * coef[1] * s0 + 3.0 * coef[5] * s0**2 + 4.0 * coef[7] * s0**3
-    return 2.0 * (coef[10] - coef[3]), 2.0 * (coef[8] + coef[3]), float(slope0), float(l_ref)
+    s0 and after it of that lane (2 c of the jump's columns acting there), the slope at s0 (a1: a shape
+    `_one_sided_bend` admits has no other term that turns the road), and l_ref."""
+    return 2.0 * (coef[10] - coef[3]), 2.0 * (coef[8] + coef[3]), float(coef[0]), float(l_ref)
 
 
 def _ill_conditioned(M: np.ndarray):
@@ -502,7 +502,7 @@ class RoadModel:
         l_ref = float(np.median([_lane_offset(s, l) for s, l in tracks]))  # the lanes' middle
         kappa, prior = _NO_ARC, None
         for _ in range(ARC_ITERATIONS):
-            bent = _arc_curvatures(coef, s0, l_ref) if _arcs_alone(res[6]) else _NO_ARC
+            bent = _arc_curvatures(coef, s0, l_ref) if _one_sided_bend(res[6]) else _NO_ARC
             if np.allclose(bent, kappa, rtol=0.02, atol=1e-5) and (kappa == _NO_ARC or prior[2] != _NO_ARC):
                 break
             prior, kappa = (coef, s0, kappa), bent
