@@ -4,9 +4,10 @@ model of all accepted trajectories (calib.roadmodel) instead of the paper's mean
 X is the tangent, at the sensor's station, of a smooth centreline fitted jointly to the trajectories
 (interpolated across the blind zone under the sensor); trajectories that do not follow it (lane changes,
 turns, other movements) are left out; each vehicle's near side is measured across the model's heading at
-it (on a bend a vehicle is turned against X). Until the model has three trajectories, X comes from
-per-vehicle tangents (a circle in the road plane on a bend, the line on a straight) gated against the
-estimate, in generations (directions tracked with a coarser X are superseded). Mount changes restart the
+it (on a bend a vehicle is turned against X). Until the model has three trajectories, and a fit as
+certain as the directions' gate that they do not contradict (`_adopted`), X comes from per-vehicle
+tangents (a circle in the road plane on a bend, the line on a straight) gated against the estimate, in
+generations (directions tracked with a coarser X are superseded). Mount changes restart the
 state: a ground-normal jump, or a run of per-vehicle direction residuals of one sign that agree and that
 no straight drive before them showed (the sensor turned about the road normal; the directions are
 reseeded from those votes). A moved static scene alone only
@@ -162,7 +163,7 @@ class Centreline:
         if due and ground.normal is not None and len(self._road.tracks) >= self.params.min_vehicles:
             self._unfitted = 0
             x0 = self._front.in_plane(self._x())
-            self._fit = self._road.fit(x0, ground.normal) or self._fit
+            self._fit = self._adopted(self._road.fit(x0, ground.normal), ground.normal)
             if self._fit is not None and self._fit.tracks >= self.params.road_min_gen_tracks:
                 self._was_trusted = True
             # (only a new fit or a new trajectory moves them: not recomputed per frame)
@@ -302,18 +303,40 @@ class Centreline:
         self._straight.extend([st for _, st in chosen])
         return True
 
-    def _disagreement_deg(self, normal: np.ndarray) -> float:
+    def _adopted(self, new, normal: np.ndarray):
+        """The fit X comes from after a refit (new, or None where the model had none): the new one, except
+        - a first fit whose own sigma exceeds the gate the directions are held to (dir_gate_deg): a line
+          through a few tracks on both sides of a tight bend misses its arcs by metres, and steering the
+          tracked points by it locked a 100 m bend's entry 7° off;
+        - a fit the vehicles' own directions contradict grossly (`_gross`) where they did not contradict
+          the last one (or there was none): a few tracks seen on one side of a tight bend fit a line
+          turned by its curve (15-20° on a 100 m bend), with a sigma of half a degree."""
+        if new is None:
+            return self._fit
+        if self._fit is None and new.sigma_deg() > self.params.dir_gate_deg:
+            return None
+        if self._gross(new, normal) and (self._fit is None or not self._gross(self._fit, normal)):
+            return self._fit
+        return new
+
+    def _gross(self, fit, normal: np.ndarray) -> bool:
+        """The vehicles' directions disagree with the fit beyond three times what both errors explain (the
+        test `_uncertainty_deg` bounds a grossly wrong model by)."""
+        dirs_se = self._dirs.spread_deg()
+        return self._disagreement_deg(normal, fit) > 3.0 * np.hypot(fit.sigma_deg(), dirs_se)
+
+    def _disagreement_deg(self, normal: np.ndarray, fit=None) -> float:
         """How far the vehicles' own directions are from what the road model says they should be, degrees:
         the weighted mean of the signed angles (about the road normal) between each recent direction of the
         statistics and the model's prediction of it: the line through the model's shape over that drive's
         positions for a straight drive (a drive across a bend's exit is the chord of its curve, not the
         station's tangent), the tangent at the station for a bend's circle tangent. Cached per fit and
         direction count."""
-        key = (self._fit, self._dirs.fitted, self._dirs.outliers)  # (the fit itself: an id could be reused)
+        f = self._fit if fit is None else fit
+        key = (f, self._dirs.fitted, self._dirs.outliers)  # (the fit itself: an id could be reused)
         old = self._disagree[0]
         if old is not None and old[0] is key[0] and old[1:] == key[1:]:
             return self._disagree[1]
-        f = self._fit
         gen = self._dirs.selected_generation()
         num = den = 0.0
         for e, (_, _, path) in zip(self._dirs.recent, self._straight):

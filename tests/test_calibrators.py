@@ -29,7 +29,7 @@ FAMILIES = {  # name: (catalogue scenario, overrides, {calibrator: (final err_de
     # a 6 % banked bend, mount on the approach inside the 60 m run-in (the surface twists along the road)
     "banking_run_in": ("banked_curve", {"duration_s": 30.0, "road.lanes": 2, "road.crossfall_pct": 0.0,
                                         "mount.station_m": 80.0},
-                       {"wen2023": (3.81614, -1.78658), "centreline": (0.04463, -0.03972)}),
+                       {"wen2023": (3.81614, -1.78658), "centreline": (0.02532, -0.01333)}),
     # the same bend's exit, mount 19 m before the bend ends: its run-off starts 11 m before the station, in
     # the blind zone (constant bank on one side, linear on the other; one twist through both left the tilt
     # 0.37 deg off, the cubic cross slope 0.12: the final error less its yaw part)

@@ -17,10 +17,11 @@ def _curves_cell(kind: str, radius_m: float, station_m: float, offset_m: float):
                                 "mount.offset_m": offset_m})
 
 
-def test_a_gross_failure_on_a_tight_bend_reports_a_large_bound():
-    # a 100 m bend, the mount inside it at the apex: the road model ends degrees off (few vehicles, a bend
-    # the blind zone hides); the vehicles' own directions disagree with it by as much, and the bound says so
-    r = shared_run(_curves_cell("arc", 100.0, 120.0, -10.0), ("centreline",))["centreline"]
+def test_a_gross_failure_at_an_s_curves_inflection_reports_a_large_bound():
+    # a 200 m S-curve, the mount outside at its inflection: the road model ends degrees off (its far bend
+    # is seen only 30-50 m out, in short broken tracks); the vehicles' own directions disagree with it by as
+    # much, and the bound says so
+    r = shared_run(_curves_cell("s_curve", 200.0, 240.0, 6.0), ("centreline",))["centreline"]
     assert r["ready"] and r["err_deg"] > 1.0  # the failure this test is about (if it is fixed, pick another)
     assert r["unc_deg"] >= r["err_deg"]
 

@@ -1,0 +1,83 @@
+"""Which road fit the centreline calibrator takes its X from: not one the vehicles' own directions
+contradict, nor a first one less certain than the gate the directions are held to (calib.centreline)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from calib.centreline import Centreline
+from calib.tracking import FinishedTrack
+
+HEIGHT_M = 6.0
+SPEED_MPS = 20.0
+
+
+def _calibrator_on_flat_ground() -> tuple[Centreline, np.ndarray]:
+    """A centreline calibrator whose road plane is fitted (its own RANSAC) to level ground HEIGHT_M below."""
+    cal = Centreline()
+    g = np.mgrid[-40:40:1.0, -40:40:1.0].reshape(2, -1).T
+    cal._front.ground.fit(np.column_stack([g, np.full(len(g), -HEIGHT_M)]).astype(np.float32))
+    return cal, cal._front.ground.normal
+
+
+def _bend_tracks(radius_m: float, inside_m: float, spans: list[tuple[float, float]], lanes=(0.0, 3.5), n=4):
+    """Near-side tracks on a bend of radius_m whose centre is on the sensor's side (inside_m from the
+    reference lane at the station, heading +x there), each seen over the arc-length spans (from the
+    station), one lane per vehicle in turn, at SPEED_MPS every 0.1 s, on the road plane."""
+    out = []
+    for k in range(n):
+        r = radius_m + lanes[k % len(lanes)]
+        for a, b in spans:
+            s = np.arange(a, b, SPEED_MPS * 0.1)
+            th = s / radius_m
+            p = np.column_stack([r * np.sin(th), radius_m - inside_m - r * np.cos(th), np.full(s.size, -HEIGHT_M)])
+            v = SPEED_MPS * np.column_stack([np.cos(th), np.sin(th), np.zeros(s.size)])
+            out.append(FinishedTrack(len(out), p, v, 10.0 * k + s / SPEED_MPS, "near_side", 0))
+    return out
+
+
+def _yaw_deg(x: np.ndarray) -> float:
+    return float(np.degrees(np.arctan2(x[1], x[0])))
+
+
+def test_a_line_through_tracks_seen_beyond_a_tight_bend_is_not_adopted():
+    # a sensor 10 m inside a 100 m bend sees its first vehicles only beyond the station (the approach
+    # fragmented); three tracks carry no shape term, and their line is turned by the curve they sample
+    cal, normal = _calibrator_on_flat_ground()
+    for trk in _bend_tracks(100.0, 10.0, [(15.0, 40.0)], n=6):
+        cal._finish_vehicle(trk, [])
+    # the first three make the bend (most recent vehicles curve), the third's circle tangent seeds X, and
+    # the model takes the drives after it
+    assert len(cal._road.tracks) == 3 and cal._dirs.count == 4
+    new = cal._road.fit(cal._front.in_plane(cal._x()), normal)
+    assert new is not None and new.columns == (0,)
+    # the line's slope is the chord's over 15-40 m (turned 15.5 deg); its own sigma, from its misfit over
+    # half the window, is a fraction of that (0.57 deg): only the vehicles' circle tangents (true +x) tell
+    assert 15.0 < _yaw_deg(new.tangent) < 16.0 and new.sigma_deg() < 1.0
+    assert abs(_yaw_deg(cal._x())) < 0.3
+    assert cal._adopted(new, normal) is None
+
+
+def test_a_fit_the_directions_agree_with_is_adopted():
+    # the same vehicles seen on both sides of a 400 m bend's station: the fit holds the tangent
+    cal, normal = _calibrator_on_flat_ground()
+    for trk in _bend_tracks(400.0, 10.0, [(-45.0, -15.0), (15.0, 45.0)], n=6):
+        cal._finish_vehicle(trk, [])
+    new = cal._road.fit(cal._front.in_plane(cal._x()), normal)
+    assert new is not None and abs(_yaw_deg(new.tangent)) < 0.05
+    assert cal._adopted(new, normal) is new
+
+
+def test_a_first_fit_less_certain_than_the_directions_gate_waits_for_more_vehicles():
+    # both sides of a 100 m bend's station: five trajectories carry a line only, which misses the arcs by
+    # metres (its own sigma says so: beyond the 2 deg gate the directions are held to); seven carry s²
+    for n, adopted in ((4, False), (5, True)):
+        cal, normal = _calibrator_on_flat_ground()
+        for trk in _bend_tracks(100.0, 10.0, [(-40.0, -15.0), (15.0, 40.0)], n=n):
+            cal._finish_vehicle(trk, [])
+        new = cal._road.fit(cal._front.in_plane(cal._x()), normal)
+        assert new is not None and new.columns == ((0, 1) if adopted else (0,))
+        assert (new.sigma_deg() > cal.params.dir_gate_deg) != adopted
+        assert cal._adopted(new, normal) is (new if adopted else None)
+        if adopted:
+            assert abs(_yaw_deg(new.tangent)) < 0.05
