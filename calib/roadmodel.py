@@ -293,6 +293,8 @@ def _ill_conditioned(M: np.ndarray):
 
 
 _KINK = (3, 4, 8, 9, 10, 11)  # the columns that carry s0
+INFLUENCE_RATIO = 2.0  # `_drop_influential`: a misfit this many times the median's goes where
+INFLUENCE_GAIN = 1.5  # the others' median misfit falls by this factor without it
 _ARC_MAX = 0.9  # (k u)² beyond which `_arc` stops bending (72° round a circle: no road in a window does)
 ARC_ITERATIONS = 4  # refits with the jump's arcs bent to the last fit's curvatures (`RoadModel._fit_once`)
 _ACROSS = (2, 4, 6, 9, 11)  # the columns that vary with a lane's offset
@@ -495,6 +497,8 @@ class RoadModel:
             if np.count_nonzero(new) < 3 or np.array_equal(new, keep):
                 break
             keep = new
+        keep, res = self._drop_influential(sel, groups, keep, res, w)
+        coef, s0 = res[0], res[4]
         # the jump's columns are parabolas until a fit says how curved its sides are; then circles of
         # those curvatures, refitted until they agree; the trimming judges positions against the last
         # (and each lane's offset from the last fit's arcs: `_own_offset`)
@@ -517,6 +521,33 @@ class RoadModel:
         t = x + slope * y
         t /= np.linalg.norm(t)
         return RoadFit(t, sigma, used, int(np.count_nonzero(~keep)), resid, x, y, coef, s0, w, cols, kappa)
+
+    def _drop_influential(self, sel, groups, keep: np.ndarray, res, w: float):
+        """(keep, res) less the trajectories that bend the shape to themselves: the kept groups misfitting
+        by more than INFLUENCE_RATIO times the median go together where the others then fit INFLUENCE_GAIN
+        times better and each of them misfits that fit beyond the rejection limit (repeated while some
+        go). A few tracks off the road's line (a lane change the smoothness test let through, a far lane's
+        view-cut ends) pull a shape of several terms their way until their misfit is within four times
+        that of the better quarter, which the pull has inflated too (a 1500 m bend's fits took a curvature
+        ending 40 m out: 0.13 m RMS, 0.14 deg; 0.015 m, 0.036 deg without three tracks)."""
+        while True:
+            rms = _group_rms([_merge(sel, g) for g in groups], res[0], res[4])
+            kept = np.flatnonzero(keep)
+            worst = kept[rms[kept] > INFLUENCE_RATIO * np.median(rms[kept])]
+            others = np.setdiff1d(kept, worst)
+            if worst.size == 0 or others.size < 3:
+                return keep, res
+            trial = keep.copy()
+            trial[worst] = False
+            alt = self._solve(_merged(sel, groups, trial), w)
+            if alt is None:
+                return keep, res
+            rms_alt = _group_rms([_merge(sel, g) for g in groups], alt[0], alt[4])
+            limit = max(self.reject_m, 4.0 * float(np.percentile(rms_alt[others], 25)))
+            if not (INFLUENCE_GAIN * np.median(rms_alt[others]) <= np.median(rms[others])
+                    and np.all(rms_alt[worst] > limit)):
+                return keep, res
+            keep, res = trial, alt
 
     def _trimmed(self, tracks, coef: np.ndarray, s0: float, kappa: tuple = _NO_ARC):
         """tracks [(s, l)] without the positions off the shape by more than trim_sigmas robust sigmas (at least

@@ -178,6 +178,25 @@ def test_a_lane_change_is_left_out_of_the_shape():
     assert np.degrees(np.arccos(fit.tangent @ X)) < 0.01
 
 
+@pytest.mark.parametrize("drift_m, seed", [(0.8, 2), (0.6, 3)])
+def test_trajectories_drifting_off_their_line_together_do_not_bend_the_shape(drift_m, seed):
+    # eight vehicles on a 1500 m bend and four more that drift out of their line past the station: all in,
+    # the shape bends their way (0.05-0.06 deg, every trajectory within four times the better quarter's
+    # misfit, which the pull inflated); without them the others fit 1.5 times better and they misfit that
+    # fit beyond the limit
+    rng = np.random.default_rng(seed)
+    model = RoadModel()
+    _fill(model, lambda s: s / 1500.0, rng, n=8)
+    s = np.arange(16.0, 60.0, 2.0)
+    for k in range(4):
+        p = _lane(lambda u: u / 1500.0, (5.0, 8.5)[k % 2], s, rng)
+        p[:, 1] += drift_m * ((s - 16.0) / 44.0) ** 2
+        model.add(p, 200.0 + 5.0 * k + s / SPEED_MPS)
+    fit = model.fit(X, UP)
+    assert fit.rejected == 4
+    assert abs(np.degrees(np.arctan2(fit.tangent[1], fit.tangent[0]))) < 0.01  # (0.003 deg)
+
+
 def test_too_few_trajectories_give_no_fit():
     model = RoadModel()
     rng = np.random.default_rng(4)
