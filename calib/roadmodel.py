@@ -483,9 +483,7 @@ class RoadModel:
                 return None
             coef, s0 = res[0], res[4]
             rms = _group_rms([_merge(sel, g) for g in groups], coef, s0)
-            # the scale from the better-fitting quarter: lane changers may be many, and must not set it
-            limit = max(self.reject_m, 4.0 * float(np.percentile(rms[keep], 25)))
-            new = rms <= limit
+            new = rms <= self._reject_limit(rms[keep])
             # a joined pair that misfits may be a wrong match: its halves are judged on their own
             bad = {k for k, g in enumerate(groups) if len(g) > 1 and not new[k]}
             if bad:
@@ -526,12 +524,13 @@ class RoadModel:
         """(keep, res) less the trajectories that bend the shape to themselves: the kept groups misfitting
         by more than INFLUENCE_RATIO times the median go together where the others then fit INFLUENCE_GAIN
         times better and each of them misfits that fit beyond the rejection limit (repeated while some
-        go). A few tracks off the road's line (a lane change the smoothness test let through, a far lane's
-        view-cut ends) pull a shape of several terms their way until their misfit is within four times
-        that of the better quarter, which the pull has inflated too (a 1500 m bend's fits took a curvature
-        ending 40 m out: 0.13 m RMS, 0.14 deg; 0.015 m, 0.036 deg without three tracks)."""
+        go). A few tracks off the road's line pull a shape of several terms their way until their misfit
+        is within four times that of the better quarter (`_reject_limit`), which the pull has inflated too
+        (a 1500 m bend's fits took a curvature ending 40 m out: 0.13 m RMS, 0.14 deg; 0.015 m, 0.036 deg
+        without the tracks that misfit it by 0.33 m)."""
+        merged = [_merge(sel, g) for g in groups]
         while True:
-            rms = _group_rms([_merge(sel, g) for g in groups], res[0], res[4])
+            rms = _group_rms(merged, res[0], res[4])
             kept = np.flatnonzero(keep)
             worst = kept[rms[kept] > INFLUENCE_RATIO * np.median(rms[kept])]
             others = np.setdiff1d(kept, worst)
@@ -542,12 +541,16 @@ class RoadModel:
             alt = self._solve(_merged(sel, groups, trial), w)
             if alt is None:
                 return keep, res
-            rms_alt = _group_rms([_merge(sel, g) for g in groups], alt[0], alt[4])
-            limit = max(self.reject_m, 4.0 * float(np.percentile(rms_alt[others], 25)))
+            rms_alt = _group_rms(merged, alt[0], alt[4])
             if not (INFLUENCE_GAIN * np.median(rms_alt[others]) <= np.median(rms[others])
-                    and np.all(rms_alt[worst] > limit)):
+                    and np.all(rms_alt[worst] > self._reject_limit(rms_alt[others]))):
                 return keep, res
             keep, res = trial, alt
+
+    def _reject_limit(self, rms_m: np.ndarray) -> float:
+        """The RMS misfit beyond which a kept trajectory is left out, metres: four times the better-fitting
+        quarter's (lane changers may be many, and must not set the scale), at least reject_m."""
+        return max(self.reject_m, 4.0 * float(np.percentile(rms_m, 25)))
 
     def _trimmed(self, tracks, coef: np.ndarray, s0: float, kappa: tuple = _NO_ARC):
         """tracks [(s, l)] without the positions off the shape by more than trim_sigmas robust sigmas (at least
