@@ -41,6 +41,9 @@ STRAIGHT_MAX_CURVED = 0.2  # share of recent tracks that may curve (lane changes
 # upper quartile dipped to 12 m early on an S-curve, whose first tracks are cut short by the view)
 SPAN_SHARE = 0.8
 SPAN_TRACKS = 8  # moving tracks seen before their spans are judged
+# the vehicles' directions contradict a road fit grossly beyond this many times what both errors explain:
+# such a fit is not adopted (`_adopted`), and the bound takes all of the disagreement (`_uncertainty_deg`)
+GROSS_FACTOR = 3.0
 SURFACE_WINDOW_M = 30.0  # [m] along the road: the surface is a local model of the station's neighbourhood
 
 
@@ -320,10 +323,10 @@ class Centreline:
         return new
 
     def _gross(self, fit, normal: np.ndarray) -> bool:
-        """The vehicles' directions disagree with the fit beyond three times what both errors explain (the
-        test `_uncertainty_deg` bounds a grossly wrong model by)."""
+        """The vehicles' directions disagree with the fit beyond GROSS_FACTOR times what both errors explain
+        (the test `_uncertainty_deg` bounds a grossly wrong model by)."""
         dirs_se = self._dirs.spread_deg()
-        return self._disagreement_deg(normal, fit) > 3.0 * np.hypot(fit.sigma_deg(), dirs_se)
+        return self._disagreement_deg(normal, fit) > GROSS_FACTOR * np.hypot(fit.sigma_deg(), dirs_se)
 
     def _disagreement_deg(self, normal: np.ndarray, fit=None) -> float:
         """How far the vehicles' own directions are from what the road model says they should be, degrees:
@@ -387,7 +390,7 @@ class Centreline:
             # the directions' own standard error explains that much of the disagreement; the rest is the model's
             excess_deg = float(np.sqrt(max(disagree_deg**2 - dirs_se_deg**2, 0.0)))
             yaw_deg = float(np.hypot(own_deg, excess_deg))
-            if disagree_deg > 3.0 * np.hypot(own_deg, dirs_se_deg):
+            if disagree_deg > GROSS_FACTOR * np.hypot(own_deg, dirs_se_deg):
                 # far beyond what either's own error explains: one of them is grossly wrong (a model locked
                 # onto the wrong shape), and the model may be off by the whole disagreement and more
                 yaw_deg = max(yaw_deg, disagree_deg + 2.0 * dirs_se_deg)
