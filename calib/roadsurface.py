@@ -19,6 +19,11 @@ line, not about the sensor's foot (l = 0), so the grade at l = 0 changes with q 
 the cubic's terms are kept only where the points show them (|t| > T_ENTER) and where they leave the cross
 slope measurable (`_separable`).
 
+A run-off is linear between constant slopes, so where each side's own line (plane and twist) is measured
+and the two meet in the blind zone, the run-off's start lies there and the station's cross slope is the line
+of its own side (`_knot_side`); the cubic only approximates that kink (0.16-0.36° off as the run-off starts
+0-7 m past the station).
+
 Which points are the carriageway: ground points within the road model's window, inside the lateral band
 the +X traffic occupies; then, once the surface rests on enough points, those within `gate_m` of it (a
 verge, the terrain beyond a kerb or the other carriageway of a crown are not the road even when the band
@@ -39,6 +44,9 @@ _CUBIC = [5, 6, 7]  # the cross slope's s² and s³ terms, and the grade's s³ t
 # the cubic terms may cost the cross slope this factor in variance: ground 20-30 m before and after the
 # station (an OS1-64 on a 6 m pole) costs 21, ground in one ring 1 m wide (a 12 m pole) 1600
 CUBIC_INFLATION = 30.0
+KNOT_SIGMAS = 4.0  # the sides' cross-slope lines differ (at the station, or in slope) beyond this: a knot
+KNOT_MIN_POINTS = 200  # ground points each side needs before its own line is judged
+KNOT_INFLATION = 10.0  # `_side_separable`: a side's grade may cost its cross slope this factor in variance
 
 
 def _monomials(s: np.ndarray, l: np.ndarray) -> np.ndarray:
@@ -67,12 +75,15 @@ class RoadSurface:
         self.reset()
 
     def reset(self) -> None:
-        self._n = 0
-        self._ata = np.zeros((_COLS, _COLS))
-        self._atz = np.zeros(_COLS)
-        self._zz = 0.0
+        # running normal equations per side of the station (0: s < 0, 1: s >= 0); the surface's are their sum
+        self._n = np.zeros(2, dtype=np.int64)
+        self._ata = np.zeros((2, _COLS, _COLS))
+        self._atz = np.zeros((2, _COLS))
+        self._zz = np.zeros(2)
+        self._inner_u = np.full(2, np.inf)  # the nearest |u| each side's ground was seen at (the blind zone)
         self._coef: np.ndarray | None = None
         self._cov: np.ndarray | None = None  # (8, 8) the coefficients' covariance (0 off the kept terms)
+        self._cross: tuple[np.ndarray, np.ndarray] | None = None  # (coef, cov) of the side whose line holds
         self._axes: np.ndarray | None = None  # (3, 3) rows s, l, h of the frozen frame, sensor frame
         self._missed = 0  # frames in a row whose candidates mostly missed the surface
 
@@ -88,9 +99,9 @@ class RoadSurface:
         if band is None:
             return
         s, h = points @ fit.x, points @ normal + d
-        lat = fit.offset(points)
-        m = (np.abs(h) < self.height_m) & (np.abs(s) <= window_m) & (lat >= band[0]) & (lat <= band[1])
-        q = points[m]
+        q = points[(np.abs(h) < self.height_m) & (np.abs(s) <= window_m)]
+        lat = fit.offset(q)  # (the shape's offset is the costly test: on the window's points only)
+        q = q[(lat >= band[0]) & (lat <= band[1])]
         if q.shape[0] < 10:
             return
         if self._axes is None:
@@ -114,12 +125,16 @@ class RoadSurface:
             return
         r = q @ self._axes.T
         A = _monomials(r[:, 0], r[:, 1])
-        self._ata += A.T @ A
-        self._atz += A.T @ r[:, 2]
-        self._zz += float(r[:, 2] @ r[:, 2])
-        self._n += q.shape[0]
-        if self._n >= self.min_points:
+        for side, m in enumerate((r[:, 0] < 0.0, r[:, 0] >= 0.0)):
+            if m.any():
+                self._ata[side] += A[m].T @ A[m]
+                self._atz[side] += A[m].T @ r[m, 2]
+                self._zz[side] += float(r[m, 2] @ r[m, 2])
+                self._n[side] += int(np.count_nonzero(m))
+                self._inner_u[side] = min(self._inner_u[side], float(np.min(np.abs(A[m, 1]))))
+        if self._n.sum() >= self.min_points:
             self._coef, self._cov = self._solve()
+            self._cross = self._knot_side()
 
     def _solve(self) -> tuple[np.ndarray | None, np.ndarray | None]:
         """(coefficients (8,), their covariance (8, 8)), the kept ones' from the residual variance: the plane
@@ -139,14 +154,16 @@ class RoadSurface:
     def _fit_terms(self, terms: list[int]) -> tuple[np.ndarray, np.ndarray, list[int]] | None:
         """(coef (8,), cov (8, 8), kept terms) of the least squares on `terms`, the weak ones (|t| < T_ENTER
         among the twist, bend and cubic) left out one at a time, the weakest first; None if singular."""
+        ata, atz = self._ata.sum(axis=0), self._atz.sum(axis=0)
+        zz, n = float(self._zz.sum()), int(self._n.sum())
         terms = list(terms)
         while True:
-            M = self._ata[np.ix_(terms, terms)]
+            M = ata[np.ix_(terms, terms)]
             if np.linalg.cond(M) > 1e12:
                 return None
-            c = np.linalg.solve(M, self._atz[terms])
-            sse = max(self._zz - 2.0 * c @ self._atz[terms] + c @ M @ c, 0.0)
-            cov = np.linalg.inv(M) * sse / max(self._n - len(terms), 1)
+            c = np.linalg.solve(M, atz[terms])
+            sse = max(zz - 2.0 * c @ atz[terms] + c @ M @ c, 0.0)
+            cov = np.linalg.inv(M) * sse / max(n - len(terms), 1)
             t = np.abs(c) / np.maximum(np.sqrt(np.diag(cov)), 1e-300)
             weak = [(t[i], k) for i, k in enumerate(terms) if k >= 3 and t[i] < T_ENTER]
             if not weak:
@@ -165,12 +182,72 @@ class RoadSurface:
     def _separable(self, terms: list[int], more: list[int], inflation: float) -> bool:
         """Whether the columns `more` (a superset of `terms`, whose third is the cross slope l) leave the
         cross slope measurable: at most `inflation` times its variance with `terms` alone."""
-        A = self._ata
+        A = self._ata.sum(axis=0)
         if np.linalg.cond(A[np.ix_(more, more)]) > 1e12:
             return False
         var = np.linalg.inv(A[np.ix_(terms, terms)])[2, 2]
         var_more = np.linalg.inv(A[np.ix_(more, more)])[2, 2]
         return bool(var_more <= inflation * var)
+
+    def _knot_side(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """(coef, cov) holding the cross-slope line of the station's side of a run-off's knot (terms l and
+        s·l), where a run-off starts or ends in the blind zone: each side of the station has its own plane
+        and twist, sharing the surface's bend (s², a crest's curvature: left out, it leaks into each side's
+        cross slope through the rings, where l and s² go together, by 0.24° on a 100 m crest). Two lines
+        that differ (in value at the station or in slope, beyond KNOT_SIGMAS) and meet between the sides'
+        nearest ground are one piecewise-linear cross slope with its knot there (a run-off is linear
+        between constant slopes), so the station takes the line of its own side of the knot. None where
+        the sides agree, or where their lines meet outside the blind zone (a whole run-off hidden in it:
+        the cubic's interpolation stands)."""
+        if min(self._n) < KNOT_MIN_POINTS or not all(self._side_separable(side) for side in (0, 1)):
+            return None
+        shared = [4] if self._coef is not None and self._coef[4] != 0.0 else []
+        own = [0, 1, 2, 3]
+        k = len(shared)
+        M = np.zeros((k + 8, k + 8))
+        rhs = np.zeros(k + 8)
+        M[:k, :k] = self._ata.sum(axis=0)[np.ix_(shared, shared)]
+        rhs[:k] = self._atz.sum(axis=0)[shared]
+        for side in (0, 1):
+            b = slice(k + 4 * side, k + 4 * side + 4)
+            M[b, b] = self._ata[side][np.ix_(own, own)]
+            M[:k, b] = self._ata[side][np.ix_(shared, own)]
+            M[b, :k] = M[:k, b].T
+            rhs[b] = self._atz[side][own]
+        if np.linalg.cond(M) > 1e12:
+            return None
+        c = np.linalg.solve(M, rhs)
+        sse = max(float(self._zz.sum()) - 2.0 * c @ rhs + c @ M @ c, 0.0)
+        cov = np.linalg.inv(M) * sse / max(int(self._n.sum()) - c.size, 1)
+        lines = [(k + 4 * side + 2, k + 4 * side + 3) for side in (0, 1)]  # (l, s·l) of each side
+        (cl, dl), (cr, dr) = lines
+        apart = [abs(c[a] - c[b]) > KNOT_SIGMAS * np.sqrt(cov[a, a] + cov[b, b] - 2.0 * cov[a, b])
+                 for a, b in ((cl, cr), (dl, dr))]
+        if not any(apart) or c[dl] == c[dr]:
+            return None  # one line through both sides (the surface's own fit reads it with less noise)
+        knot_u = (c[cr] - c[cl]) / (c[dl] - c[dr])  # where the two lines c + d u meet
+        if not -self._inner_u[0] <= knot_u <= self._inner_u[1]:
+            return None
+        at = list(lines[0] if knot_u > 0.0 else lines[1])
+        coef, full = np.zeros(_COLS), np.zeros((_COLS, _COLS))
+        coef[[2, 3]] = c[at]
+        full[np.ix_([2, 3], [2, 3])] = cov[np.ix_(at, at)]
+        return coef, full
+
+    def _side_separable(self, side: int) -> bool:
+        """Whether a side's ground separates its cross slope from its grade: the cross slope at the side's
+        middle (along the road) may cost at most KNOT_INFLATION times its variance with no grade or twist in.
+        Ground in one ring (|s| 21-24 m from a Pandar64 on a 12 m pole) ties l to s, s² + l² = r²: a grade is
+        then a cross slope (inflation 730, against 1.0-1.1 for ground 15-30 m out), and a side's line came
+        out 36° across."""
+        A = self._ata[side]
+        own = [0, 1, 2, 3]
+        M = A[np.ix_(own, own)]
+        if A[0, 0] <= 0.0 or np.linalg.cond(M) > 1e12:
+            return False
+        mid = np.array([0.0, 0.0, 1.0, A[0, 1] / A[0, 0]])  # d/dl at the side's mean u
+        var = mid @ np.linalg.inv(M) @ mid
+        return bool(var <= KNOT_INFLATION * np.linalg.inv(A[np.ix_([0, 2], [0, 2])])[1, 1])
 
     def normal_sigma_deg(self, p: np.ndarray) -> float:
         """1-sigma of `normal_at(p)`, degrees, p (3,) sensor frame: from the fit's residual variance, both
@@ -179,7 +256,10 @@ class RoadSurface:
             return 0.0
         u, v = (self._axes[:2] @ p) / _SCALE_M
         rows = _gradient_rows(u, v)
-        return float(np.degrees(np.sqrt(max(np.trace(rows @ self._cov @ rows.T), 0.0))))
+        var = np.diag(rows @ self._cov @ rows.T).copy()
+        if self._cross is not None:  # the cross slope is its side's line
+            var[1] = rows[1] @ self._cross[1] @ rows[1]
+        return float(np.degrees(np.sqrt(max(var.sum(), 0.0))))
 
     def normal_at(self, p: np.ndarray) -> np.ndarray | None:
         """(3,) unit upward normal of the surface above the sensor-frame point p (3,), or None before the
@@ -187,6 +267,9 @@ class RoadSurface:
         if self._coef is None:
             return None
         u, v = (self._axes[:2] @ p) / _SCALE_M
-        dh_ds, dh_dl = _gradient_rows(u, v) @ self._coef
+        rows = _gradient_rows(u, v)
+        dh_ds, dh_dl = rows @ self._coef
+        if self._cross is not None:
+            dh_dl = rows[1] @ self._cross[0]
         n = self._axes.T @ np.array([-dh_ds, -dh_dl, 1.0])
         return n / np.linalg.norm(n)

@@ -32,10 +32,10 @@ FAMILIES = {  # name: (catalogue scenario, overrides, {calibrator: (final err_de
                        {"wen2023": (3.81614, -1.78658), "centreline": (0.02532, -0.01333)}),
     # the same bend's exit, mount 19 m before the bend ends: its run-off starts 11 m before the station, in
     # the blind zone (constant bank on one side, linear on the other; one twist through both left the tilt
-    # 0.37 deg off, the cubic cross slope 0.12: the final error less its yaw part)
+    # 0.37 deg off, a cubic cross slope 0.12, the sloped side's own line 0.05: the final error less its yaw)
     "banking_run_off": ("banked_curve", {"duration_s": 30.0, "road.lanes": 2, "road.crossfall_pct": 0.0,
                                          "mount.station_m": 300.0},
-                        {"wen2023": (3.49136, 2.07336), "centreline": (0.11938, -0.01937)}),
+                        {"wen2023": (3.49136, 2.07336), "centreline": (0.05122, -0.01391)}),
     # a T junction whose first fitted vehicles are crossing traffic: the bootstrap must end on the road the
     # sensor stands beside, not the crossing one 90 deg away (0.029 -> 0.050 when the nearest road had to be
     # seen as often as the crossing one before it replaces it: 15 vehicles fitted on it instead of 20)
@@ -114,6 +114,16 @@ def test_the_span_a_track_needs_follows_the_sensors_reach_only_below_the_paramet
     assert cal._min_span_m() == 20.0
     cal._spans.extend([9.0] * 30)  # rain: every track spans 9 m
     assert cal._min_span_m() == pytest.approx(SPAN_SHARE * 9.0)
+
+
+def test_a_high_pole_that_sees_the_road_in_about_one_ring_keeps_its_tilt():
+    # a Pandar64 (lowest beam -25 deg) on a 12 m pole over a 5 % grade sees the carriageway only 21-30 m out
+    # on either side, near one ring, where s² + l² = r² ties a grade to a cross slope: each side's own
+    # cross-slope line (calib.roadsurface's run-off rule) came out 36 deg across before such sides were
+    # left to the surface's single fit
+    r = shared_run(plan_cell("sensors", {"sensor.model": "hesai-pandar64", "mount.height_m": 12.0}),
+                   ("centreline",))["centreline"]
+    assert r["ready"] and r["err_deg"] <= 0.05, r
 
 
 @pytest.mark.parametrize(("height_m", "offset_m", "sign"), [(15.0, -22.0, 1.0), (3.0, 25.0, -1.0)])

@@ -324,35 +324,69 @@ def _runoff_surface(ring_m: tuple[float, float], starts_m: float | None, rng, n=
     return np.column_stack([s, l, z + rng.normal(0.0, 0.01, n)]), q
 
 
-def _surface_roll_err_deg(pts: np.ndarray, q0: float) -> tuple[float, float]:
+def _surface_roll_err_deg(pts: np.ndarray, q0: float, d: float = 5.7) -> tuple[float, float]:
     """The surface's roll error at the reference lane (6 m left, at the station), degrees, and its own
-    1-sigma there."""
+    1-sigma there (d: the ground plane's offset, the band within its 0.3 m)."""
     surface = RoadSurface(seed=0)
     straight = RoadFit(X, 0.0, 3, 0, 0.0, X, np.array([0.0, 1.0, 0.0]), np.zeros(12), 0.0, 50.0)
     for chunk in np.array_split(pts, 12):
-        surface.add(chunk, straight, UP, 5.7, (4.0, 9.0), 30.0)  # the band within the plane's 0.3 m
+        surface.add(chunk, straight, UP, d, (4.0, 9.0), 30.0)
     p = np.array([0.0, 6.0, -6.0])
     n = surface.normal_at(p)
     return float(np.degrees(np.arctan2(n[1], n[2]) - np.arctan(-q0))), surface.normal_sigma_deg(p)
 
 
-@pytest.mark.parametrize("starts_m", [-11.0, 7.0, None])
-def test_road_surface_cross_slope_where_a_runoff_starts_in_the_blind_zone_is_interpolated_smoothly(starts_m):
+@pytest.mark.parametrize("starts_m", [-11.0, 0.0, 7.0, None])
+def test_road_surface_cross_slope_where_a_runoff_starts_in_the_blind_zone_is_its_own_sides_line(starts_m):
     # ground 20-30 m before and after the station (an OS1-64 on a 6 m pole): a run-off starting in the blind
-    # zone leaves the cross slope constant on one side and linear on the other. One twist through both sides
-    # reads their mean at the station; the cubic cross slope meets both sides' value and slope (a Hermite
-    # interpolant between the windows' middles, s = ±25 m): q(0) = (q₋ + q₊)/2 + 50 m (q₋' - q₊')/8
+    # zone leaves the cross slope constant on one side and linear on the other. The two lines meet at the
+    # run-off's start, and the station lies on one side of it: its cross slope is that side's line, exactly
+    # (within the surface's own 3 sigma: 0.045° where the sloped side's line is carried 20 m to the station,
+    # 0.005° on the constant side). A cubic through both sides (a Hermite interpolant between the windows'
+    # middles, s = ±25 m: q(0) = (q₋ + q₊)/2 + 50 m (q₋' - q₊')/8) read 0.04°, 0.36° and 0.16° off
     rng = np.random.default_rng(7)
     pts, q = _runoff_surface((20.0, 30.0), starts_m, rng)
     q0, q_minus, q_plus = (float(q(np.array(s))) for s in (0.0, -25.0, 25.0))
     slope_minus, slope_plus = (float(q(np.array(s + 0.5)) - q(np.array(s - 0.5))) for s in (-25.0, 25.0))
     hermite_err_deg = np.degrees((q_minus + q_plus) / 2 + 50.0 * (slope_minus - slope_plus) / 8 - q0)
-    linear_err_deg = np.degrees((q_minus + q_plus) / 2 - q0)
     err, sigma = _surface_roll_err_deg(pts, q0)
-    # (roll is about X: a cross slope error dq turns the normal by -dq); within two of its own sigmas
-    assert -err == pytest.approx(hermite_err_deg, abs=2.0 * sigma), (err, hermite_err_deg, sigma)
-    if starts_m is not None:
-        assert abs(err) < abs(linear_err_deg) / 3  # 0.04 against 0.40 deg, 0.16 against 0.52 deg
+    assert abs(err) <= 3.0 * sigma, (err, sigma)
+    if starts_m is not None and starts_m >= 0.0:
+        assert abs(err) < abs(hermite_err_deg) / 4, (err, hermite_err_deg)
+
+
+def test_a_crest_seen_in_rings_is_no_runoff():
+    # ground in rings 20-30 m from a 6 m pole (s² + l² = r² on each: l and s² go together) over a 100 m
+    # crest (-8 %/100 m) with no cross slope: each side's cross-slope line must share the crest's curvature,
+    # or the curvature leaks into them (0.24° on the 100 m crest of the `vertical` plan) and they seem to
+    # meet in the blind zone
+    rng = np.random.default_rng(3)
+    r = rng.choice(np.arange(20.0, 30.5, 0.7), 12000)
+    l = rng.uniform(4.0, 9.0, r.size)
+    s = np.sqrt(r**2 - l**2) * rng.choice([-1.0, 1.0], r.size)
+    z = -6.0 - 0.5 * 8e-4 * s**2
+    pts = np.column_stack([s, l, z + rng.normal(0.0, 0.01, r.size)])
+    err, sigma = _surface_roll_err_deg(pts, 0.0, d=6.25)
+    assert abs(err) < 3.0 * sigma, (err, sigma)
+
+
+@pytest.mark.parametrize("ring", [True, False])
+def test_a_side_seen_in_one_ring_does_not_separate_its_grade_from_its_cross_slope(ring):
+    # the one beam of a Pandar64 on a 12 m pole that meets the road within 30 m (-25 deg: r = 23 m, 3 cm
+    # range noise) draws one ring, s = sqrt(r² - l²): a grade is a function of l there, and the side's own
+    # line (`_knot_side`) would trade the two; ground 15-30 m along the road separates them
+    rng = np.random.default_rng(5)
+    n = 6000
+    l = rng.uniform(4.0, 9.0, n)
+    r = 23.0 + rng.normal(0.0, 0.03, n)
+    s = np.sqrt(r**2 - l**2) if ring else rng.uniform(15.0, 30.0, n)
+    pts = np.column_stack([np.concatenate([-s, s]), np.concatenate([l, l]),
+                           -12.0 + 0.01 * rng.normal(size=2 * n)])
+    surface = RoadSurface(seed=0)
+    straight = RoadFit(X, 0.0, 3, 0, 0.0, X, np.array([0.0, 1.0, 0.0]), np.zeros(12), 0.0, 50.0)
+    surface.add(pts, straight, UP, 12.0, (4.0, 9.0), 30.0)
+    assert surface.ready
+    assert surface._side_separable(0) == surface._side_separable(1) == (not ring)
 
 
 def test_road_surface_keeps_a_plane_where_the_ground_is_one_ring():
@@ -427,3 +461,4 @@ def test_a_bend_seen_on_one_side_of_the_station_is_extrapolated_on_its_circle(ra
     err = np.degrees(np.arctan2(fit.tangent[1], fit.tangent[0])) - 3.0
     assert abs(err) < 0.05
     assert fit.s0 == pytest.approx(s0_m, abs=0.3)
+
