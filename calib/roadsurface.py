@@ -193,7 +193,7 @@ class RoadSurface:
         """(coef, cov) holding the cross-slope line of the station's side of a run-off's knot (terms l and
         s·l), where a run-off starts or ends in the blind zone: each side of the station has its own plane
         and twist, sharing the surface's bend (s², a crest's curvature: left out, it leaks into each side's
-        cross slope through the rings, where l and s² go together, by 0.24° on a 100 m crest). Two lines
+        cross slope through the rings, where l and s² go together: 0.27° of roll on a 100 m crest). Two lines
         that differ (in value at the station or in slope, beyond KNOT_SIGMAS) and meet between the sides'
         nearest ground are one piecewise-linear cross slope with its knot there (a run-off is linear
         between constant slopes), so the station takes the line of its own side of the knot. None where

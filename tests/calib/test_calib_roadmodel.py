@@ -358,7 +358,7 @@ def test_road_surface_cross_slope_where_a_runoff_starts_in_the_blind_zone_is_its
 def test_a_crest_seen_in_rings_is_no_runoff():
     # ground in rings 20-30 m from a 6 m pole (s² + l² = r² on each: l and s² go together) over a 100 m
     # crest (-8 %/100 m) with no cross slope: each side's cross-slope line must share the crest's curvature,
-    # or the curvature leaks into them (0.24° on the 100 m crest of the `vertical` plan) and they seem to
+    # or the curvature leaks into them (0.27° on the 100 m crest of the `vertical` plan) and they seem to
     # meet in the blind zone
     rng = np.random.default_rng(3)
     r = rng.choice(np.arange(20.0, 30.5, 0.7), 12000)
@@ -461,4 +461,3 @@ def test_a_bend_seen_on_one_side_of_the_station_is_extrapolated_on_its_circle(ra
     err = np.degrees(np.arctan2(fit.tangent[1], fit.tangent[0])) - 3.0
     assert abs(err) < 0.05
     assert fit.s0 == pytest.approx(s0_m, abs=0.3)
-
