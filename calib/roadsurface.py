@@ -62,6 +62,16 @@ def _gradient_rows(u: float, v: float) -> np.ndarray:
                      [0.0, 0.0, 1.0, u, 0.0, u * u, u ** 3, 0.0]]) / _SCALE_M
 
 
+def _least_squares(M: np.ndarray, b: np.ndarray, zz: float, n: int) -> tuple[np.ndarray, np.ndarray] | None:
+    """(coef, cov) of the normal equations M coef = b over n points whose heights square-sum to zz: the
+    covariance from the residual variance; None where M is singular (condition beyond 1e12)."""
+    if np.linalg.cond(M) > 1e12:
+        return None
+    c = np.linalg.solve(M, b)
+    sse = max(zz - 2.0 * c @ b + c @ M @ c, 0.0)
+    return c, np.linalg.inv(M) * sse / max(n - c.size, 1)
+
+
 class RoadSurface:
     """Running normal equations of the carriageway's height field; `normal_at(p)` its unit normal."""
 
@@ -158,12 +168,10 @@ class RoadSurface:
         zz, n = float(self._zz.sum()), int(self._n.sum())
         terms = list(terms)
         while True:
-            M = ata[np.ix_(terms, terms)]
-            if np.linalg.cond(M) > 1e12:
+            fit = _least_squares(ata[np.ix_(terms, terms)], atz[terms], zz, n)
+            if fit is None:
                 return None
-            c = np.linalg.solve(M, atz[terms])
-            sse = max(zz - 2.0 * c @ atz[terms] + c @ M @ c, 0.0)
-            cov = np.linalg.inv(M) * sse / max(n - len(terms), 1)
+            c, cov = fit
             t = np.abs(c) / np.maximum(np.sqrt(np.diag(cov)), 1e-300)
             weak = [(t[i], k) for i, k in enumerate(terms) if k >= 3 and t[i] < T_ENTER]
             if not weak:
@@ -214,11 +222,10 @@ class RoadSurface:
             M[:k, b] = self._ata[side][np.ix_(shared, own)]
             M[b, :k] = M[:k, b].T
             rhs[b] = self._atz[side][own]
-        if np.linalg.cond(M) > 1e12:
+        fit = _least_squares(M, rhs, float(self._zz.sum()), int(self._n.sum()))
+        if fit is None:
             return None
-        c = np.linalg.solve(M, rhs)
-        sse = max(float(self._zz.sum()) - 2.0 * c @ rhs + c @ M @ c, 0.0)
-        cov = np.linalg.inv(M) * sse / max(int(self._n.sum()) - c.size, 1)
+        c, cov = fit
         lines = [(k + 4 * side + 2, k + 4 * side + 3) for side in (0, 1)]  # (l, s·l) of each side
         (cl, dl), (cr, dr) = lines
         apart = [abs(c[a] - c[b]) > KNOT_SIGMAS * np.sqrt(cov[a, a] + cov[b, b] - 2.0 * cov[a, b])
