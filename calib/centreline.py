@@ -34,6 +34,11 @@ SPREAD_GROWTH = 0.25  # the tangent spread is measured again when the fit's traj
 SPREAD_EVERY_S = 10.0  # [s] or this long after it was last measured
 FIT_GROWTH = 0.05  # the road model is refitted once this fraction of its trajectories (at least one) is new
 MOVEMENT_DEG = 10.0  # [deg] straight drives this close in direction are one movement (bootstrap)
+# a moving straight track this long shows its movement's line (`_nearest_movement`) even when too short to fit:
+# a signal's red breaks the approach beside a junction's corner into 8-18 m pieces while the crossing road
+# flows, 2-3 m farther out
+LINE_SPAN_M = 8.0
+NEARER_M = 1.0  # [m] one movement passes nearer the sensor than another by more than this
 PATH_POINTS = 16  # positions kept per straight drive, for the model's prediction of its line (_disagreement_deg)
 STRAIGHT_MAX_CURVED = 0.2  # share of recent tracks that may curve (lane changes) on a straight road
 # rain (or fog) shortens every return's reach, and with it every track: a track need span only this share of
@@ -63,6 +68,8 @@ class Centreline:
         # per entry of _dirs.recent: (straight, distance m, path): a straight drive's line distance from the
         # sensor's foot in the road plane, and its positions (thinned; None for a bend's circle tangent)
         self._straight: deque = deque(maxlen=self._dirs.keep_last)
+        # (direction, distance m) of recent moving straight tracks, fitted or not (`_nearest_movement`)
+        self._lines: deque = deque(maxlen=self._dirs.keep_last)
         self._road = RoadModel(p.road_max_tracks, window_m=p.road_window_m, reject_m=p.road_reject_m,
                                min_gen_tracks=p.road_min_gen_tracks)
         self._fit = None
@@ -91,7 +98,10 @@ class Centreline:
         self._front.mount_changed(ground_too=False)
         self._restart()
 
-    def _restart(self) -> None:
+    def _restart(self, keep_lines: bool = False) -> None:
+        """Start the road's estimate again; the movements seen stay only where the sensor did not move."""
+        if not keep_lines:
+            self._lines.clear()
         self._dirs.reset()
         self._straight.clear()
         self._bends.clear()
@@ -201,6 +211,9 @@ class Centreline:
         vd = track_direction(trk.positions, trk.times, normal)
         if vd is not None and vd.speed_mps >= p.min_speed_mps:
             self._spans.append(vd.span_m)
+            if (normal is not None and vd.span_m >= LINE_SPAN_M and vd.rms_m <= p.straightness_max_m
+                    and trk.positions.shape[0] >= p.min_track_detections):
+                self._lines.append((vd.direction, _line_distance_m(trk.positions, vd.direction, normal)))
         if (vd is None or trk.positions.shape[0] < p.min_track_detections or vd.span_m < self._min_span_m()
                 or vd.speed_mps < p.min_speed_mps):
             return False  # too short or stationary
@@ -228,13 +241,14 @@ class Centreline:
             direction = vd.direction  # a straight drive
         else:
             return added  # neither (a lane change): its direction is not the road's
+        distance_m = _line_distance_m(trk.positions, vd.direction, normal)
+        if not (self._trusted() or bending) and self._beyond_nearest(direction, distance_m):
+            return added  # another road than the one the sensor is beside (a bend's pieces turn with it)
         self._dirs.add(vd, trk.gen, normal, direction)
-        along = trk.positions - np.outer(trk.positions @ normal, normal)
         line = direction is vd.direction
         path = trk.positions[np.unique(np.linspace(0, len(trk.positions) - 1, PATH_POINTS).round().astype(int))
                              ] if line else None
-        self._straight.append((line, float(np.median(np.linalg.norm(
-            along - np.outer(along @ vd.direction, vd.direction), axis=1))), path))
+        self._straight.append((line, distance_m, path))
         if line and not self._trusted() and self._adopt_main_movement(bending):
             return False
         # a run of same-sign residuals beyond bump_dir_deg: the sensor turned about the road normal. Only
@@ -274,34 +288,50 @@ class Centreline:
         older = [e for e, st in list(zip(self._dirs.recent, self._straight))[:-window] if st[0]]
         return any(abs(self._dirs.residual_deg(e[0], normal) - now_deg) <= band for e in older)
 
+    def _nearest_movement(self) -> tuple[np.ndarray, float] | None:
+        """(direction, distance m) of the recent straight track nearest the sensor that another one runs
+        alike with (directions folded: both senses of one road are one movement; a stray is none): the road
+        the sensor is mounted beside. None before two tracks agree."""
+        if len(self._lines) < 2:
+            return None
+        d = np.array([e[0] for e in self._lines])
+        dist = np.array([e[1] for e in self._lines])
+        movement = (np.abs(d @ d.T) >= np.cos(np.radians(MOVEMENT_DEG))).sum(axis=1) >= 2
+        if not movement.any():
+            return None
+        k = int(np.flatnonzero(movement)[np.argmin(dist[movement])])
+        return d[k], float(dist[k])
+
+    def _beyond_nearest(self, direction: np.ndarray, distance_m: float) -> bool:
+        """The drive (direction, distance of its line from the sensor) is another movement than the nearest
+        one, and passes farther out: at a junction's corner the crossing road, not the approach beside it."""
+        nearest = self._nearest_movement()
+        return (nearest is not None and abs(direction @ nearest[0]) < np.cos(np.radians(MOVEMENT_DEG))
+                and nearest[1] < distance_m - NEARER_M)
+
     def _adopt_main_movement(self, bending: bool) -> bool:
-        """While the road model is not trusted: when the straight drives nearest the sensor (the road it is
-        mounted beside; at a junction the first vehicles may all be crossing traffic, farther out) are
-        another movement than the current X, start again from that movement (directions folded: both
-        senses of one road count together). Not on a bend (`bending`: most recent vehicles curve) whose
-        road model holds its trajectories (residual within road_reject_m): straight-looking drives over a
-        bend are its chords, not another road. True if it did."""
+        """While the road model is not trusted: when the nearest movement (`_nearest_movement`: the road
+        the sensor is mounted beside; at a junction the first vehicles may all be crossing traffic, farther
+        out) is another one than the current X, start again from its straight drives. Not on a bend
+        (`bending`: most recent vehicles curve) whose road model holds its trajectories (residual within
+        road_reject_m): straight-looking drives over a bend are its chords, not another road. True if it
+        did."""
         if bending and self._fit is not None and self._fit.residual_m <= self.params.road_reject_m:
             return False
         kept = [(e, st) for e, st in zip(self._dirs.recent, self._straight) if st[0]]
-        if len(kept) < 3:
-            return False
-        d = np.array([e[0] for e, _ in kept])
-        dist = np.array([st[1] for _, st in kept])
-        alike = np.abs(d @ d.T) >= np.cos(np.radians(MOVEMENT_DEG))
-        movement = alike.sum(axis=1) >= 2  # a drive another one agrees with, not a stray
+        nearest = self._nearest_movement()
         x = self._x()
-        if not movement.any() or x is None:
+        if len(kept) < 3 or nearest is None or x is None:
             return False
-        nearest = int(np.flatnonzero(movement)[np.argmin(dist[movement])])
-        if abs(d[nearest] @ x) >= np.cos(np.radians(MOVEMENT_DEG)):
+        cos = np.cos(np.radians(MOVEMENT_DEG))
+        if abs(nearest[0] @ x) >= cos:
             return False
-        chosen = [(e, st) for (e, st), a in zip(kept, alike[nearest]) if a]
+        chosen = [(e, st) for e, st in kept if abs(e[0] @ nearest[0]) >= cos]
         # a few strays agree too: the nearest movement replaces X only once it is seen as often as X's own
-        along_x = int(np.count_nonzero(np.abs(d @ x) >= np.cos(np.radians(MOVEMENT_DEG))))
-        if along_x > len(chosen):
+        along_x = sum(1 for e, _ in kept if abs(e[0] @ x) >= cos)
+        if not chosen or along_x > len(chosen):
             return False
-        self._restart()
+        self._restart(keep_lines=True)
         self._dirs.reseed([e for e, _ in chosen])
         self._straight.extend([st for _, st in chosen])
         return True
@@ -427,3 +457,10 @@ class Centreline:
             vehicles_fitted=int(max(self._fitted, self._dirs.fitted) if self._fit is not None else self._dirs.fitted), uncertainty_deg=unc, diagnostics=diag, name=self.name,
             oracle=p.oracle, stamp=fr.stamp,
         )
+
+
+def _line_distance_m(positions: np.ndarray, direction: np.ndarray, normal: np.ndarray) -> float:
+    """How far the line of a track's positions (m, 3) along `direction` passes from the sensor in the road
+    plane (normal), metres: the median of the positions' distances across it."""
+    along = positions - np.outer(positions @ normal, normal)
+    return float(np.median(np.linalg.norm(along - np.outer(along @ direction, direction), axis=1)))
