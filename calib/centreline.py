@@ -39,6 +39,10 @@ MOVEMENT_DEG = 10.0  # [deg] straight drives this close in direction are one mov
 # flows, 2-3 m farther out
 LINE_SPAN_M = 8.0
 NEARER_M = 1.0  # [m] one movement passes nearer the sensor than another by more than this
+# [deg] a drive this far in direction from the nearest movement is another road's (a junction's crossing road
+# runs at 60-90°); nearer in direction it may be the same road's further along a bend, whose pieces' lines
+# pass the sensor wherever their chords point (16° apart at a 300 m bend's exit)
+CROSSING_DEG = 30.0
 PATH_POINTS = 16  # positions kept per straight drive, for the model's prediction of its line (_disagreement_deg)
 STRAIGHT_MAX_CURVED = 0.2  # share of recent tracks that may curve (lane changes) on a straight road
 # rain (or fog) shortens every return's reach, and with it every track: a track need span only this share of
@@ -242,8 +246,9 @@ class Centreline:
         else:
             return added  # neither (a lane change): its direction is not the road's
         distance_m = _line_distance_m(trk.positions, vd.direction, normal)
+        # (not on a bend: its pieces turn with it)
         if not (self._trusted() or bending) and self._beyond_nearest(direction, distance_m):
-            return added  # another road than the one the sensor is beside (a bend's pieces turn with it)
+            return added  # another road than the one the sensor is beside
         self._dirs.add(vd, trk.gen, normal, direction)
         line = direction is vd.direction
         path = trk.positions[np.unique(np.linspace(0, len(trk.positions) - 1, PATH_POINTS).round().astype(int))
@@ -303,10 +308,11 @@ class Centreline:
         return d[k], float(dist[k])
 
     def _beyond_nearest(self, direction: np.ndarray, distance_m: float) -> bool:
-        """The drive (direction, distance of its line from the sensor) is another movement than the nearest
-        one, and passes farther out: at a junction's corner the crossing road, not the approach beside it."""
+        """The drive (direction, distance of its line from the sensor) crosses the nearest movement (by more
+        than CROSSING_DEG) and passes farther out: at a junction's corner the crossing road, not the approach
+        beside it."""
         nearest = self._nearest_movement()
-        return (nearest is not None and abs(direction @ nearest[0]) < np.cos(np.radians(MOVEMENT_DEG))
+        return (nearest is not None and abs(direction @ nearest[0]) < np.cos(np.radians(CROSSING_DEG))
                 and nearest[1] < distance_m - NEARER_M)
 
     def _adopt_main_movement(self, bending: bool) -> bool:

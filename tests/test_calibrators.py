@@ -37,9 +37,10 @@ FAMILIES = {  # name: (catalogue scenario, overrides, {calibrator: (final err_de
                                          "mount.station_m": 300.0},
                         {"wen2023": (3.49136, 2.07336), "centreline": (0.05122, -0.01391)}),
     # a T junction whose first fitted vehicles are crossing traffic: the bootstrap must end on the road the
-    # sensor stands beside, not the crossing one 90 deg away (0.029 -> 0.050 when the nearest road had to be
-    # seen as often as the crossing one before it replaces it: 15 vehicles fitted on it instead of 20)
-    "tee": ("tee", {}, {"wen2023": (33.5827, 33.5827), "centreline": (0.02815, 0.02815)}),
+    # sensor stands beside, not the crossing one 90 deg away (0.028 -> 0.012 once the nearest movement was
+    # read from every moving straight track, the approach's short pieces too, and the crossing road's
+    # drives farther out were no longer averaged in: converged after 7 vehicles, not 15)
+    "tee": ("tee", {}, {"wen2023": (33.5827, 33.5827), "centreline": (0.01241, 0.00568)}),
     "yaw40": ("straight", {"duration_s": 30.0, "mount.yaw_deg": 40.0, "mount.pitch_deg": 10.0, "mount.roll_deg": -6.0},
               {"wen2023": (0.20535, 0.03636), "centreline": (0.00295, 0.0024)}),
 }
