@@ -25,11 +25,6 @@ from calib.detection import Detections
 
 _BIG = 1e12
 _CROSS_SPEED_VAR = 2.0**2  # (m/s)², sideways speed prior of a new track once the road direction is known
-# a track ends as a trajectory only with this many measurements the field of view did not cut: a vehicle seen
-# only while the lowest beam crosses its roof (coming up under a 3 m pole pitched 15°, 24 m of it) has no
-# near side, its tracked point drifts across the road by up to its width, and the straight road took a
-# curvature from two such tracks (1.49° off)
-MIN_WHOLE = 3
 
 
 _I3 = np.eye(3)
@@ -213,17 +208,13 @@ class Track:
         self.ts.append(t)
         self.cut.append(truncated)
 
-    @property
-    def whole(self) -> int:
-        """Measurements of the vehicle the field of view did not cut."""
-        return len(self.cut) - sum(self.cut)
-
     def smoothed(self) -> FinishedTrack:
-        """The track's measurements the field of view did not cut (at least MIN_WHOLE), off-side ones
-        dropped (`near_side_inliers`), filtered again with the same constant-velocity KalmanFilter and
-        RTS-smoothed."""
+        """The track's measurements, off-side ones dropped (`near_side_inliers`), filtered again with the
+        same constant-velocity KalmanFilter and RTS-smoothed."""
+        zs, ts = np.array(self.zs), np.array(self.ts)
         whole = ~np.array(self.cut)
-        zs, ts = np.array(self.zs)[whole], np.array(self.ts)[whole]
+        if np.count_nonzero(whole) >= 3:
+            zs, ts = zs[whole], ts[whole]
         keep = near_side_inliers(zs, curved=self.params.near_side_curved)
         zs, ts = zs[keep], ts[keep]
         dts = np.maximum(np.diff(ts), 0.0)
@@ -314,7 +305,7 @@ class Tracker:
             if i not in matched_trk:
                 trk.misses += 1
             if trk.misses > self.p.max_misses:
-                if trk.hits >= self.p.min_hits and trk.whole >= MIN_WHOLE:
+                if trk.hits >= self.p.min_hits:
                     finished.append(trk.smoothed())
             else:
                 alive.append(trk)

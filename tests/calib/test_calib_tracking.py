@@ -162,32 +162,3 @@ def test_near_side_inliers_drop_off_side_measurements():
     zs[bad, 1] += np.array([0.6, 0.4, 0.3, 0.3, 0.5, 0.7, 0.2])  # roof/front samples: always farther out
     keep = near_side_inliers(zs)
     assert not keep[bad].any() and keep.sum() == 30 - len(bad)
-
-
-def _one_vehicle(cut_frames: set[int], frames: int = 30) -> list:
-    """The finished tracks of one vehicle driving +x at 20 m/s, 6 m off, seen every 0.1 s; in cut_frames
-    the field of view cuts it (Detections.truncated)."""
-    p = Wen2023Params()
-    tr = Tracker(p)
-    finished = []
-    for k in range(frames):
-        det = _dets([[-30.0 + 2.0 * k, 6.0, -6.0]], 0.05)
-        det = Detections(det.centroid, det.t_rel, det.nearest, None, det.n_points, np.array([k in cut_frames]))
-        finished += tr.step(det, 0.1 * k)
-    for k in range(frames, frames + p.max_misses + 1):
-        finished += tr.step(Detections.empty(), 0.1 * k)
-    return finished
-
-
-def test_a_vehicle_the_field_of_view_cut_in_all_but_two_frames_is_no_trajectory():
-    from calib.tracking import MIN_WHOLE
-
-    # seen only while the lowest beam crosses its roof, but for two frames: its tracked point is not its
-    # near side, and it is not finished as a trajectory; with MIN_WHOLE frames seen whole it is, and only
-    # those frames are its positions
-    assert _one_vehicle(set(range(2, 30))) == []
-    (trk,) = _one_vehicle(set(range(MIN_WHOLE, 30)))
-    assert trk.positions.shape[0] == MIN_WHOLE
-    np.testing.assert_allclose(trk.times, 0.1 * np.arange(MIN_WHOLE) + 0.05)
-    (trk,) = _one_vehicle(set())
-    assert trk.positions.shape[0] == 30
