@@ -26,7 +26,8 @@ FAMILIES = {  # name: (catalogue scenario, overrides, {calibrator: (final err_de
     "crest": ("grade", {"duration_s": 30.0, "road.grade_pct": 4.0, "road.grade_end_pct": -4.0,
                         "road.vertical_curve_m": 100.0, "road.vertical_curve_offset_m": 0.0},
               {"wen2023": (0.53157, 0.01169), "centreline": (0.00472, 0.0037)}),
-    # a 6 % banked bend, mount on the approach inside the 60 m run-in (the surface twists along the road)
+    # a 6 % banked bend, mount 80 m into it (the 60 m run-in, centred on the bend's start, ends 50 m before
+    # the station; the pin keeps its old name)
     "banking_run_in": ("banked_curve", {"duration_s": 30.0, "road.lanes": 2, "road.crossfall_pct": 0.0,
                                         "mount.station_m": 80.0},
                        {"wen2023": (3.81614, -1.78658), "centreline": (0.02532, -0.01333)}),
