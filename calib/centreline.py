@@ -213,11 +213,13 @@ class Centreline:
         p = self.params
         normal = self._front.ground.normal
         vd = track_direction(trk.positions, trk.times, normal)
+        # how far its line passes from the sensor: which road it is on (`_nearest_movement`)
+        distance_m = None if vd is None or normal is None else _line_distance_m(trk.positions, vd.direction, normal)
         if vd is not None and vd.speed_mps >= p.min_speed_mps:
             self._spans.append(vd.span_m)
-            if (normal is not None and vd.span_m >= LINE_SPAN_M and vd.rms_m <= p.straightness_max_m
+            if (distance_m is not None and vd.span_m >= LINE_SPAN_M and vd.rms_m <= p.straightness_max_m
                     and trk.positions.shape[0] >= p.min_track_detections):
-                self._lines.append((vd.direction, _line_distance_m(trk.positions, vd.direction, normal)))
+                self._lines.append((vd.direction, distance_m))
         if (vd is None or trk.positions.shape[0] < p.min_track_detections or vd.span_m < self._min_span_m()
                 or vd.speed_mps < p.min_speed_mps):
             return False  # too short or stationary
@@ -245,7 +247,6 @@ class Centreline:
             direction = vd.direction  # a straight drive
         else:
             return added  # neither (a lane change): its direction is not the road's
-        distance_m = _line_distance_m(trk.positions, vd.direction, normal)
         # (not on a bend: its pieces turn with it)
         if not (self._trusted() or bending) and self._beyond_nearest(direction, distance_m):
             return added  # another road than the one the sensor is beside
