@@ -335,7 +335,10 @@ class Centreline:
             return False
         chosen = [(e, st) for e, st in kept if abs(e[0] @ nearest[0]) >= cos]
         # a few strays agree too: the nearest movement replaces X only once it is seen as often as X's own
-        along_x = sum(1 for e, _ in kept if abs(e[0] @ x) >= cos)
+        # drives, but for those of a road crossing it farther out (another road's, `_beyond_nearest`)
+        crossing = abs(nearest[0] @ x) < np.cos(np.radians(CROSSING_DEG))
+        along_x = sum(1 for e, st in kept if abs(e[0] @ x) >= cos
+                      and not (crossing and st[1] > nearest[1] + NEARER_M))
         if not chosen or along_x > len(chosen):
             return False
         self._restart(keep_lines=True)

@@ -40,8 +40,9 @@ FAMILIES = {  # name: (catalogue scenario, overrides, {calibrator: (final err_de
     # a T junction whose first fitted vehicles are crossing traffic: the bootstrap must end on the road the
     # sensor stands beside, not the crossing one 90 deg away (0.028 -> 0.012 once the nearest movement was
     # read from every moving straight track, the approach's short pieces too, and the crossing road's
-    # drives farther out were no longer averaged in: converged after 7 vehicles, not 15)
-    "tee": ("tee", {}, {"wen2023": (33.5827, 33.5827), "centreline": (0.01241, 0.00568)}),
+    # drives farther out were no longer averaged in: converged after 7 vehicles, not 15; 0.01241 -> 0.01147
+    # once the crossing road's drives fitted before no longer counted against the road beside the sensor)
+    "tee": ("tee", {}, {"wen2023": (33.5827, 33.5827), "centreline": (0.01147, 0.00087)}),
     "yaw40": ("straight", {"duration_s": 30.0, "mount.yaw_deg": 40.0, "mount.pitch_deg": 10.0, "mount.roll_deg": -6.0},
               {"wen2023": (0.20535, 0.03636), "centreline": (0.00295, 0.0024)}),
 }

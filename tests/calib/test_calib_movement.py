@@ -60,3 +60,16 @@ def test_without_the_approach_the_nearest_flowing_movement_is_taken():
     # nothing nearer than the stem flows: its drives, seen twice as often as X's, replace it
     cal = _junction_corner(approach=False)
     assert abs(abs(_yaw_deg(cal._x())) - 90.0) < 0.5
+
+
+def test_the_road_beside_the_sensor_replaces_crossing_traffic_fitted_before_it():
+    # a priority junction 30 m ahead: the minor road's vehicles, 38 m off, are the first four fitted; two
+    # drives of the major road beside the sensor, 15 m off, replace them at once, the drives farther out
+    # not counting against them
+    cal = _calibrator_on_flat_ground()
+    for t0 in (2.0, 3.0, 4.0, 5.0):
+        cal._finish_vehicle(_drive((38.0, -20.0), 90.0, 40.0, t0), [])
+    assert abs(abs(_yaw_deg(cal._x())) - 90.0) < 0.5
+    for t0 in (7.0, 9.0):
+        cal._finish_vehicle(_drive((30.0, 15.5), 180.0, 60.0, t0), [])
+    assert abs(_yaw_deg(cal._x())) < 0.5 or abs(abs(_yaw_deg(cal._x())) - 180.0) < 0.5
