@@ -14,6 +14,17 @@ from tools.bench_calib import SyntheticRoad, Vehicle, Wall, traffic
 BEAMS, COLUMNS = 48, 1024
 
 
+def centreline_on_flat_ground(height_m: float):
+    """A centreline calibrator whose road plane is fitted (its own RANSAC) to level ground height_m below the
+    sensor, for tests that hand it finished tracks."""
+    from calib.centreline import Centreline
+
+    cal = Centreline()
+    g = np.mgrid[-40:40:1.0, -40:40:1.0].reshape(2, -1).T
+    cal._front.ground.fit(np.column_stack([g, np.full(len(g), -height_m)]).astype(np.float32))
+    return cal
+
+
 def err_deg(R_a: np.ndarray, R_b: np.ndarray) -> float:
     """Geodesic angle of R_aᵀ R_b, degrees."""
     return float(np.degrees(np.arccos(np.clip((np.trace(R_a.T @ R_b) - 1.0) / 2.0, -1.0, 1.0))))

@@ -4,6 +4,7 @@ contradict, nor a first one less certain than the gate the directions are held t
 from __future__ import annotations
 
 import numpy as np
+from calib_synth import centreline_on_flat_ground
 
 from calib.centreline import Centreline
 from calib.tracking import FinishedTrack
@@ -13,10 +14,7 @@ SPEED_MPS = 20.0
 
 
 def _calibrator_on_flat_ground() -> tuple[Centreline, np.ndarray]:
-    """A centreline calibrator whose road plane is fitted (its own RANSAC) to level ground HEIGHT_M below."""
-    cal = Centreline()
-    g = np.mgrid[-40:40:1.0, -40:40:1.0].reshape(2, -1).T
-    cal._front.ground.fit(np.column_stack([g, np.full(len(g), -HEIGHT_M)]).astype(np.float32))
+    cal = centreline_on_flat_ground(HEIGHT_M)
     return cal, cal._front.ground.normal
 
 

@@ -5,20 +5,13 @@ nearest that two tracks agree on, even when its traffic is broken into pieces to
 from __future__ import annotations
 
 import numpy as np
+from calib_synth import centreline_on_flat_ground
 
 from calib.centreline import Centreline
 from calib.tracking import FinishedTrack
 
 HEIGHT_M = 6.0
 SPEED_MPS = 13.0
-
-
-def _calibrator_on_flat_ground() -> Centreline:
-    """A centreline calibrator whose road plane is fitted (its own RANSAC) to level ground HEIGHT_M below."""
-    cal = Centreline()
-    g = np.mgrid[-40:40:1.0, -40:40:1.0].reshape(2, -1).T
-    cal._front.ground.fit(np.column_stack([g, np.full(len(g), -HEIGHT_M)]).astype(np.float32))
-    return cal
 
 
 def _drive(start: tuple[float, float], heading_deg: float, span_m: float, t0: float) -> FinishedTrack:
@@ -37,7 +30,7 @@ def _junction_corner(approach: bool) -> Centreline:
     """The corner of a signalised tee's approach (the 3-arm `junctions` cells at the stop line): the
     approach 4 m off, its vehicles braking for the red in 16-18 m pieces (when `approach`); the far side's
     outbound traffic 17 m off, one drive; the stem's traffic flowing past 8 m off, along -y."""
-    cal = _calibrator_on_flat_ground()
+    cal = centreline_on_flat_ground(HEIGHT_M)
     tracks = []
     if approach:
         tracks += [_drive((-70.0, 4.0), 0.0, 18.0, 3.7), _drive((-36.0, 4.0), 0.0, 16.0, 6.2)]
@@ -66,7 +59,7 @@ def test_the_road_beside_the_sensor_replaces_crossing_traffic_fitted_before_it()
     # a priority junction 30 m ahead: the minor road's vehicles, 38 m off, are the first four fitted; two
     # drives of the major road beside the sensor, 15 m off, replace them at once, the drives farther out
     # not counting against them
-    cal = _calibrator_on_flat_ground()
+    cal = centreline_on_flat_ground(HEIGHT_M)
     for t0 in (2.0, 3.0, 4.0, 5.0):
         cal._finish_vehicle(_drive((38.0, -20.0), 90.0, 40.0, t0), [])
     assert abs(abs(_yaw_deg(cal._x())) - 90.0) < 0.5
