@@ -53,6 +53,8 @@ SPAN_TRACKS = 8  # moving tracks seen before their spans are judged
 # the vehicles' directions contradict a road fit grossly beyond this many times what both errors explain:
 # such a fit is not adopted (`_adopted`), and the bound takes all of the disagreement (`_uncertainty_deg`)
 GROSS_FACTOR = 3.0
+GROSS_WORSE = 2.0  # a grossly contradicted refit replaces a contradicted fit only if not this much worse
+HOLD_RATIO = 8.0  # a refit this many times less certain than the fit in use does not replace it (`_adopted`)
 SURFACE_WINDOW_M = 30.0  # [m] along the road: the surface is a local model of the station's neighbourhood
 
 
@@ -334,6 +336,8 @@ class Centreline:
         if abs(nearest[0] @ x) >= cos:
             return False
         chosen = [(e, st) for e, st in kept if abs(e[0] @ nearest[0]) >= cos]
+        if _spread_deg([e[0] for e, _ in chosen], nearest[0], self._front.ground.normal) > self.params.dir_gate_deg:
+            return False  # chords of a bend (at an S-curve's inflection they scatter by 8°), not a road's drives
         # a few strays agree too: the nearest movement replaces X only once it is seen as often as X's own
         # drives, but for those of a road crossing it farther out (another road's, `_beyond_nearest`)
         crossing = abs(nearest[0] @ x) < np.cos(np.radians(CROSSING_DEG))
@@ -352,13 +356,24 @@ class Centreline:
           through a few tracks on both sides of a tight bend misses its arcs by metres, and steering the
           tracked points by it locked a 100 m bend's entry 7° off;
         - a fit the vehicles' own directions contradict grossly (`_gross`) where they did not contradict
-          the last one (or there was none): a few tracks seen on one side of a tight bend fit a line
-          turned by its curve (15-20° on a 100 m bend), with a sigma of half a degree."""
+          the last one (or there was none), or GROSS_WORSE times more: a few tracks seen on one side of a
+          tight bend fit a line turned by its curve (15-20° on a 100 m bend), with a sigma of half a degree;
+          at an S-curve's inflection, where every fit is contradicted by 1.3-2° (the drives are chords), a
+          last refit by 8.1° against 2.0° ended a run 5.9° off;
+        - a refit HOLD_RATIO times less certain than the fit in use, which the directions do not
+          contradict: it says less than that fit knew. Refits on nearly the same trajectories took a
+          spurious term (a 1500 m bend's curvature ending 30-40 m out: sigma 0.25° against 0.002-0.03°,
+          the tangent 0.2° off for a few vehicles) or rested on fewer of them (a newer generation's first
+          tens: 0.35° against 0.024°); over 60 s runs the estimate then left the 0.1° band long after it
+          had converged."""
         if new is None:
             return self._fit
-        if self._fit is None and new.sigma_deg() > self.params.dir_gate_deg:
-            return None
-        if self._gross(new, normal) and (self._fit is None or not self._gross(self._fit, normal)):
+        if self._fit is None:
+            return None if new.sigma_deg() > self.params.dir_gate_deg or self._gross(new, normal) else new
+        if self._gross(new, normal) and (not self._gross(self._fit, normal) or self._disagreement_deg(normal, new)
+                                         > GROSS_WORSE * self._disagreement_deg(normal)):
+            return self._fit
+        if new.sigma_deg() > HOLD_RATIO * self._fit.sigma_deg() and not self._gross(self._fit, normal):
             return self._fit
         return new
 
@@ -474,3 +489,14 @@ def _line_distance_m(positions: np.ndarray, direction: np.ndarray, normal: np.nd
     plane (normal), metres: the median of the positions' distances across it."""
     along = positions - np.outer(positions @ normal, normal)
     return float(np.median(np.linalg.norm(along - np.outer(along @ direction, direction), axis=1)))
+
+
+def _spread_deg(directions: list, reference: np.ndarray, normal: np.ndarray) -> float:
+    """The range of the directions' (3,) signed angles from `reference` about `normal` (folded onto its
+    sense), degrees: a road's straight drives agree within tenths of a degree (junctions' approaches:
+    0.0-0.9 deg), a bend's chords do not."""
+    if not directions:
+        return 0.0
+    d = np.array(directions)
+    d *= np.sign(d @ reference)[:, None]
+    return float(np.degrees(np.ptp(np.arcsin(np.clip(np.cross(reference, d) @ normal, -1.0, 1.0)))))

@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 from calib_synth import centreline_on_flat_ground
 
-from calib.centreline import Centreline
+from calib.centreline import HOLD_RATIO, Centreline
 from calib.tracking import FinishedTrack
 
 HEIGHT_M = 6.0
@@ -79,3 +79,26 @@ def test_a_first_fit_less_certain_than_the_directions_gate_waits_for_more_vehicl
         assert cal._adopted(new, normal) is (new if adopted else None)
         if adopted:
             assert abs(_yaw_deg(new.tangent)) < 0.05
+
+
+def test_a_refit_far_less_certain_than_the_fit_in_use_does_not_replace_it():
+    # six vehicles on both sides of a 400 m bend's station fit its curvature and tangent; a refit on three
+    # of them carries a line only, whose misfit over the bend makes it thousands of times less certain
+    # (and 0.14 deg off) while the directions do not contradict it: the fit in use stays, and the other
+    # way round the certain one replaces it
+    cal, normal = _calibrator_on_flat_ground()
+    both = _bend_tracks(400.0, 10.0, [(-45.0, -15.0), (15.0, 45.0)], n=6)
+    for trk in both:
+        cal._finish_vehicle(trk, [])
+    sure = cal._road.fit(cal._front.in_plane(cal._x()), normal)
+    cal._road.reset()
+    for trk in both[:6]:
+        cal._road.add(trk.positions, trk.times)
+    vague = cal._road.fit(cal._front.in_plane(cal._x()), normal)
+    assert sure.columns == (0, 1) and vague.columns == (0,)
+    assert vague.sigma_deg() > HOLD_RATIO * sure.sigma_deg() and 0.1 < abs(_yaw_deg(vague.tangent)) < 0.2
+    assert not cal._gross(vague, normal) and not cal._gross(sure, normal)
+    cal._fit = sure
+    assert cal._adopted(vague, normal) is sure
+    cal._fit = vague
+    assert cal._adopted(sure, normal) is sure

@@ -66,3 +66,16 @@ def test_the_road_beside_the_sensor_replaces_crossing_traffic_fitted_before_it()
     for t0 in (7.0, 9.0):
         cal._finish_vehicle(_drive((30.0, 15.5), 180.0, 60.0, t0), [])
     assert abs(_yaw_deg(cal._x())) < 0.5 or abs(abs(_yaw_deg(cal._x())) - 180.0) < 0.5
+
+
+def test_drives_beside_the_sensor_that_scatter_like_a_bends_chords_do_not_replace_x():
+    # the two drives beside the sensor of the last test, but 5 deg apart (chords of an S-curve's bends
+    # seen at its inflection, where a road's straight drives agree within tenths of a degree): no restart
+    # from them, the drives fitted first stay and X with them
+    cal = centreline_on_flat_ground(HEIGHT_M)
+    for t0 in (2.0, 3.0, 4.0, 5.0):
+        cal._finish_vehicle(_drive((38.0, -20.0), 90.0, 40.0, t0), [])
+    for t0, heading_deg in ((7.0, 177.5), (9.0, 182.5)):
+        cal._finish_vehicle(_drive((30.0, 15.5), heading_deg, 60.0, t0), [])
+    assert len(cal._straight) == 6 and cal._dirs.fitted == 4
+    assert abs(abs(_yaw_deg(cal._x())) - 90.0) < 0.5
