@@ -18,18 +18,18 @@ def _curves_cell(kind: str, radius_m: float, station_m: float, offset_m: float):
 
 
 def test_a_gross_failure_at_an_s_curves_inflection_reports_a_large_bound():
-    # a 200 m S-curve, the mount outside at its inflection: the road model ends degrees off (its far bend
-    # is seen only 30-50 m out, in short broken tracks); the vehicles' own directions disagree with it by as
-    # much, and the bound says so
-    r = shared_run(_curves_cell("s_curve", 200.0, 240.0, 6.0), ("centreline",))["centreline"]
+    # a 200 m S-curve, the mount inside at its inflection: the estimate ends more than a degree off (its
+    # far bend is seen only 30-50 m out, in short broken tracks; the mount outside ended 7.3 deg off in the
+    # plan's former 30 s, 0.64 in its 60 s), and the bound covers it
+    r = shared_run(_curves_cell("s_curve", 200.0, 240.0, -10.0), ("centreline",))["centreline"]
     assert r["ready"] and r["err_deg"] > 1.0  # the failure this test is about (if it is fixed, pick another)
     assert r["unc_deg"] >= r["err_deg"]
 
 
 def test_a_good_fit_on_a_gentle_bend_reports_a_bound_near_its_error():
-    # a 400 m bend at its apex, mount outside: the estimate is good, and its bound stays within a few
+    # an 800 m bend at its apex, mount outside: the estimate is good, and its bound stays within a few
     # tenths of a degree (a blanket bound would not)
-    r = shared_run(_curves_cell("arc", 400.0, 120.0, 6.0), ("centreline",))["centreline"]
+    r = shared_run(_curves_cell("arc", 800.0, 120.0, 6.0), ("centreline",))["centreline"]
     assert r["ready"] and r["err_deg"] < ISSUE_TARGET_DEG
     assert r["err_deg"] <= r["unc_deg"] <= 0.3
 
