@@ -370,10 +370,11 @@ class Centreline:
             return self._fit
         if self._fit is None:
             return None if new.sigma_deg() > self.params.dir_gate_deg or self._gross(new, normal) else new
-        if self._gross(new, normal) and (not self._gross(self._fit, normal) or self._disagreement_deg(normal, new)
+        in_use_gross = self._gross(self._fit, normal)
+        if self._gross(new, normal) and (not in_use_gross or self._disagreement_deg(normal, new)
                                          > GROSS_WORSE * self._disagreement_deg(normal)):
             return self._fit
-        if new.sigma_deg() > HOLD_RATIO * self._fit.sigma_deg() and not self._gross(self._fit, normal):
+        if new.sigma_deg() > HOLD_RATIO * self._fit.sigma_deg() and not in_use_gross:
             return self._fit
         return new
 
