@@ -336,8 +336,6 @@ class Centreline:
         if abs(nearest[0] @ x) >= cos:
             return False
         chosen = [(e, st) for e, st in kept if abs(e[0] @ nearest[0]) >= cos]
-        if _spread_deg([e[0] for e, _ in chosen], nearest[0], self._front.ground.normal) > self.params.dir_gate_deg:
-            return False  # chords of a bend (at an S-curve's inflection they scatter by 8°), not a road's drives
         # a few strays agree too: the nearest movement replaces X only once it is seen as often as X's own
         # drives, but for those of a road crossing it farther out (another road's, `_beyond_nearest`)
         crossing = abs(nearest[0] @ x) < np.cos(np.radians(CROSSING_DEG))
@@ -345,6 +343,8 @@ class Centreline:
                       and not (crossing and st[1] > nearest[1] + NEARER_M))
         if not chosen or along_x > len(chosen):
             return False
+        if _spread_deg([e[0] for e, _ in chosen], nearest[0], self._front.ground.normal) > self.params.dir_gate_deg:
+            return False  # chords of a bend (at an S-curve's inflection they scatter by 8°), not a road's drives
         self._restart(keep_lines=True)
         self._dirs.reseed([e for e, _ in chosen])
         self._straight.extend([st for _, st in chosen])
