@@ -27,6 +27,11 @@ class RangeBackground:
         self.change_fraction = float(change_fraction)
         self.relearn()
 
+    @property
+    def ranges(self) -> np.ndarray:
+        """(rings, columns) float32 the farthest return learned per pixel, metres (-inf: never hit)."""
+        return self._bg
+
     def relearn(self) -> None:
         """Forget the static scene and learn it again over the next `frames` frames."""
         self._bg = np.full(self.shape, -np.inf, np.float32)  # farthest return per pixel

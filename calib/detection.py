@@ -17,6 +17,13 @@ rear face while leaving), which biases a direction. We track instead:
 Before any travel direction is known (bootstrap), the tracked point is the cluster's point nearest to the
 sensor horizontally, put on the plane (its lateral coordinate is the near side too, except at long range
 where the nearest sample may lie on the front face).
+
+That extreme is the vehicle's only where the vehicle's outline ends there. Seen far up its lane from a
+sensor beside a bend, a vehicle shows what sticks out beside the one ahead of it, or beside a pole or a
+sign near the sensor, and its extreme is the shadow's edge: up to a metre inside the vehicle 40-60 m out
+(measured against SUMO's poses at a 300 m bend's exit). With `occlusion` such a detection is `truncated`
+(the tracker leaves it out of the smoothed trajectory): its point lies at an end of its outline, and just
+beyond that end a nearer cluster or a nearer static surface (the learned background) covers its direction.
 """
 
 from __future__ import annotations
@@ -25,6 +32,15 @@ from dataclasses import dataclass
 
 import numpy as np
 from numba import njit
+
+# `occlusion`: a nearer cluster within this many degrees of a tracked point's direction hides the ray beside
+# it (a few columns of a 1024-2048-column sensor: a gap of background between the two is seen wider), and
+# is nearer by this many metres plus this share of the point's range (the ground beside a vehicle 100 m out
+# undulates by metres of range from column to column)
+OCCLUSION_TOL_DEG = 0.5
+OCCLUSION_MARGIN_M = 0.5
+OCCLUSION_MARGIN_SHARE = 0.1
+OCCLUSION_COLUMNS = 2  # the background's columns looked at beyond a cluster's end (`_hidden_by_background`)
 
 _OFFSETS = np.array(
     [(dx, dy, dz) for dx in (-1, 0, 1) for dy in (-1, 0, 1) for dz in (-1, 0, 1) if (dx, dy, dz) > (0, 0, 0)]
@@ -137,7 +153,14 @@ class Detections:
     near_side : (m, 3) float64 or None, tracked point w.r.t. a known travel direction (module docstring)
     n_points  : (m,) int64
     truncated : (m,) bool, the cluster touches the first or last beam: the field of view cuts it (a
-                vehicle right below the sensor shows only part of its roof), so its tracked point is off
+                vehicle right below the sensor shows only part of its roof), or (with `occlusion`) a nearer
+                cluster hides the ray beside its tracked point: either way that point is an edge of what
+                is seen, not of the vehicle
+    side_heading, side_across : (m, 3) float64 or None, the unit in-plane directions along and across which
+                 the near side was measured (the heading given, the road normal × it)
+    side_along : (m,) float64 or None, metres: how far along the heading the near side's band of points lies
+                 from the near-side point (the cluster's mean); a vehicle turned by θ from that heading has
+                 its side θ·side_along off the point there (`calib.tracking.Track.smoothed` takes it out)
     """
 
     centroid: np.ndarray
@@ -146,6 +169,9 @@ class Detections:
     near_side: np.ndarray | None
     n_points: np.ndarray
     truncated: np.ndarray
+    side_heading: np.ndarray | None = None
+    side_across: np.ndarray | None = None
+    side_along: np.ndarray | None = None
 
     @property
     def count(self) -> int:
@@ -172,6 +198,8 @@ def describe_clusters(
     side_band_m: float = 0.0,
     heading=None,
     straight: bool = False,
+    occlusion: bool = False,
+    background=None,
 ) -> Detections:
     """One tracked point per cluster that looks like a vehicle.
 
@@ -185,6 +213,12 @@ def describe_clusters(
     road model's tangent); without it every cluster is measured across u.
     straight : the road is straight (every vehicle's side runs along u): the band shrinks with the share of
     range noise that goes across the road.
+    occlusion : a cluster whose tracked point lies at a nearer cluster's edge (in azimuth) is `truncated`:
+    a vehicle seen along its lane behind another shows only what sticks out beside it, and its near side
+    is the shadow's edge (metres inside the vehicle 50-80 m up the lane from a sensor outside a bend).
+    background : optional with occlusion, (ranges (rings, columns) float32, pixel (n,) int64): the learned
+    static background's range per pixel (-inf: never hit) and each point's flat pixel (< 0: none): a pole or
+    a sign nearer than a vehicle hides it like a nearer vehicle does.
     """
     order = _by_label(labels)  # the points with a label, by label (stable)
     if order.size == 0:
@@ -207,7 +241,7 @@ def describe_clusters(
     # bootstrap: horizontally nearest point, dropped onto the road plane
     k = _horizontally_nearest(p, p_n, normal, starts)
     nearest = p[k] - height[k, None] * normal
-    near_side = None
+    near_side = side_heading = side_across = side_along = None
     if u is not None:
         # each cluster measured across its own travel direction where the road's shape is known (on a
         # bend a vehicle is turned against the overall X, and its near corner, not its side, would be the
@@ -221,7 +255,6 @@ def describe_clusters(
         c_w = np.einsum("ij,ij->i", centroid, wc)  # the centroid's offset across the travel direction
         sign = np.where(c_w >= 0.0, 1.0, -1.0)
         along, q = _along_and_q(p, np.ascontiguousarray(uc), wc, sign, seg)
-        along = np.add.reduceat(along, starts) / counts
         band = np.full(starts.size, side_band_m)
         if straight:
             # every vehicle runs along u: the band need only hold the range noise's share across the road,
@@ -230,13 +263,24 @@ def describe_clusters(
             # (+12 mm at 75 m on paper_table)
             across = np.abs(c_w) / np.linalg.norm(centroid, axis=1)
             band *= across
-        q_lo, q_hi = _band_middle(q, starts, band)
+        q_lo, q_hi, band_along = _band_middle(q, along, starts, band)
+        k = _segment_argmin(q, starts)  # the near side's extreme point
+        along = np.add.reduceat(along, starts) / counts
         lat_side = sign * 0.5 * (q_lo + q_hi)
         near_side = -d * normal + along[:, None] * uc + lat_side[:, None] * wc
+        side_heading, side_across, side_along = uc, wc, band_along - along
     if rg is None or n_rings < 2:
         truncated = np.zeros(starts.size, bool)
     else:
         truncated = (np.minimum.reduceat(rg, starts) == 0) | (np.maximum.reduceat(rg, starts) == n_rings - 1)
+    if occlusion:
+        truncated = truncated | _occluded(p, starts, k, np.radians(OCCLUSION_TOL_DEG), OCCLUSION_MARGIN_M,
+                                          OCCLUSION_MARGIN_SHARE)
+        if background is not None:
+            ranges, pixel = background
+            truncated = truncated | _hidden_by_background(
+                np.ascontiguousarray(pixel[order], np.int64), starts, k, ranges, OCCLUSION_COLUMNS,
+                OCCLUSION_MARGIN_M, OCCLUSION_MARGIN_SHARE, np.linalg.norm(p[k], axis=1))
     sel = np.flatnonzero(ok)
     return Detections(
         centroid=centroid[sel],
@@ -245,6 +289,9 @@ def describe_clusters(
         near_side=None if near_side is None else near_side[sel],
         n_points=counts[sel].astype(np.int64),
         truncated=truncated[sel],
+        side_heading=None if side_heading is None else np.ascontiguousarray(side_heading[sel]),
+        side_across=None if side_across is None else side_across[sel],
+        side_along=None if side_along is None else side_along[sel],
     )
 
 
@@ -316,16 +363,116 @@ def _dot3(a0, a1, a2, b0, b1, b2):
 
 
 @njit(cache=True, nogil=True)
-def _band_middle(q, starts, band_m):
+def _segment_argmin(q, starts):
+    """Per segment [starts[k], starts[k+1]) of q: the index (into q) of its first minimum."""
+    m = starts.size
+    out = np.empty(m, np.int64)
+    for k in range(m):
+        end = starts[k + 1] if k + 1 < m else q.size
+        out[k] = starts[k] + np.argmin(q[starts[k]:end])
+    return out
+
+
+@njit(cache=True, nogil=True)
+def _occluded(p, starts, ext, tol_rad, margin_m, margin_share):
+    """(m,) bool per cluster (segments of p (n, 3) at starts): its point ext[k] lies within tol_rad of an
+    end of the cluster's azimuth interval, and just beyond that end (within tol_rad) a nearer cluster covers
+    the point's elevation: the end is the nearer one's shadow, not the vehicle's outline. Nearer: all of it
+    by margin_m plus margin_share of the point's range. Azimuths are taken about each cluster's first point
+    (no wrap at ±π)."""
+    m = starts.size
+    ref = np.empty(m)
+    lo = np.empty(m)
+    hi = np.empty(m)
+    el_lo = np.empty(m)
+    el_hi = np.empty(m)
+    near = np.empty(m)
+    for k in range(m):
+        end = starts[k + 1] if k + 1 < m else p.shape[0]
+        ref[k] = np.arctan2(p[starts[k], 1], p[starts[k], 0])
+        lo[k], hi[k], el_lo[k], el_hi[k], near[k] = np.inf, -np.inf, np.inf, -np.inf, np.inf
+        for i in range(starts[k], end):
+            a = np.arctan2(p[i, 1], p[i, 0]) - ref[k]
+            a = (a + np.pi) % (2.0 * np.pi) - np.pi
+            rho = np.hypot(p[i, 0], p[i, 1])
+            e = np.arctan2(p[i, 2], rho)
+            lo[k] = min(lo[k], a)
+            hi[k] = max(hi[k], a)
+            el_lo[k] = min(el_lo[k], e)
+            el_hi[k] = max(el_hi[k], e)
+            near[k] = min(near[k], rho)
+    out = np.zeros(m, np.bool_)
+    for k in range(m):
+        q = ext[k]
+        r_e = np.hypot(p[q, 0], p[q, 1])
+        e_e = np.arctan2(p[q, 2], r_e)
+        a_e = (np.arctan2(p[q, 1], p[q, 0]) - ref[k] + np.pi) % (2.0 * np.pi) - np.pi
+        for side in (-1.0, 1.0):
+            edge = lo[k] if side < 0 else hi[k]
+            if side * (edge - a_e) > tol_rad:
+                continue  # the point is inside the outline: what hides the end does not hide it
+            w0 = min(edge, edge + side * tol_rad)  # the window beyond the end, about ref[k]
+            w1 = max(edge, edge + side * tol_rad)
+            for j in range(m):
+                if j == k or near[j] > r_e - margin_m - margin_share * r_e:
+                    continue
+                if not (el_lo[j] - tol_rad <= e_e <= el_hi[j] + tol_rad):
+                    continue
+                shift = (ref[j] - ref[k] + np.pi) % (2.0 * np.pi) - np.pi  # j's interval about ref[k]
+                if lo[j] + shift <= w1 and hi[j] + shift >= w0:
+                    out[k] = True
+        # (both ends are looked at: a point at a narrow cluster's either end)
+    return out
+
+
+@njit(cache=True, nogil=True)
+def _hidden_by_background(pixel, starts, ext, ranges, k, margin_m, margin_share, range_ext):
+    """(m,) bool per cluster (segments of pixel (n,) at starts): its point ext[k] lies within k columns of an
+    end of the cluster's columns on the point's ring's image, and one of the k columns beyond that end holds
+    a background surface (ranges (rings, columns)) nearer than the point (range_ext (m,)) by margin_m plus
+    margin_share of its range."""
+    m = starts.size
+    n_cols = ranges.shape[1]
+    half = n_cols // 2
+    out = np.zeros(m, np.bool_)
+    for c in range(m):
+        pe = pixel[ext[c]]
+        if pe < 0:
+            continue
+        ring, col = pe // n_cols, pe % n_cols
+        end = starts[c + 1] if c + 1 < m else pixel.size
+        lo, hi = 0, 0
+        for i in range(starts[c], end):
+            if pixel[i] >= 0:
+                d = ((pixel[i] % n_cols) - col + half) % n_cols - half
+                lo = min(lo, d)
+                hi = max(hi, d)
+        limit = range_ext[c] - margin_m - margin_share * range_ext[c]
+        for side, edge in ((-1, lo), (1, hi)):
+            if abs(edge) > k:
+                continue
+            for j in range(1, k + 1):
+                v = ranges[ring, (col + edge + side * j) % n_cols]
+                if np.isfinite(v) and v < limit:
+                    out[c] = True
+    return out
+
+
+@njit(cache=True, nogil=True)
+def _band_middle(q, along, starts, band_m):
     """Per segment [starts[k], starts[k+1]) of q: the two middle values (equal for an odd count) of the
-    values within band_m[k] of the segment's minimum (q <= min + band_m[k]), i.e. the median's two halves.
-    band_m (m,) one band per segment."""
+    values within band_m[k] of the segment's minimum (q <= min + band_m[k]), i.e. the median's two halves,
+    and the mean of `along` over those values' points. band_m (m,) one band per segment."""
     m = starts.size
     q_lo = np.empty(m)
     q_hi = np.empty(m)
+    a_band = np.empty(m)
     for k in range(m):
-        seg = q[starts[k]:starts[k + 1] if k + 1 < m else q.size]
-        near = np.sort(seg[seg <= seg.min() + band_m[k]])
+        end = starts[k + 1] if k + 1 < m else q.size
+        seg = q[starts[k]:end]
+        inside = seg <= seg.min() + band_m[k]
+        near = np.sort(seg[inside])
         q_lo[k] = near[(near.size - 1) // 2]
         q_hi[k] = near[near.size // 2]
-    return q_lo, q_hi
+        a_band[k] = along[starts[k]:end][inside].mean()
+    return q_lo, q_hi, a_band

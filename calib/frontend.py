@@ -155,7 +155,7 @@ class Frontend:
         self._last_stamp = stamp
         self.dropped_total += dropped
         events: list[str] = []
-        fg = labels = rings = None
+        fg = labels = rings = pixel = None
         bg_ready = False
         jumped = False
         ground_points = None
@@ -203,7 +203,9 @@ class Frontend:
             dets = describe_clusters(fg_pts, t_rel[fg_idx], labels, normal, self.ground.d, u,
                                      p.cluster_min_points, p.cluster_max_extent_m, _MIN_VEHICLE_HEIGHT_M,
                                      None if rings is None else rings[fg_idx], self._n_rings, p.side_band_m,
-                                     heading if u is not None else None, straight)
+                                     heading if u is not None else None, straight, p.occlusion_cut,
+                                     (self._background.ranges, pixel[fg_idx]) if p.occlusion_cut and pixel is not None
+                                     else None)
         # 4. tracking
         finished = self.tracker.step(dets, stamp, u, gen) if fg is not None else []
         self._frame += 1

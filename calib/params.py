@@ -44,6 +44,9 @@ class Wen2023Params:
     min_hits: int = _p(3, 1, 100000)  # detections before a track is confirmed
     max_track_steps: int = _p(1500, 10, 1000000)  # history bound of one track (oldest dropped)
     near_side_curved: bool = _p(False)  # off-side measurements judged against a quadratic, not the track's line
+    occlusion_cut: bool = _p(False)  # a tracked point at the edge of a nearer object's shadow is dropped
+    # (calib.detection)
+    near_side_turn: bool = _p(False)  # near side moved onto the vehicle's own heading (calib.tracking)
     # direction statistics
     min_track_span_m: float = _p(20.0, 0.1, 10000.0)  # [m] shorter (or stationary) tracks are not fitted
     min_track_detections: int = _p(5, 3, 100000)  # measurements a fitted track must have
@@ -108,6 +111,8 @@ class CentrelineParams(Wen2023Params):
 
     side_band_m: float = _p(0.15, 0.0, 2.0)  # [m] (the paper's tracked point: the extreme, 0)
     near_side_curved: bool = _p(True)  # (bends: a line drops an arc's ends or middle)
+    occlusion_cut: bool = _p(True)  # (a vehicle far up its lane shows what sticks out beside what is nearer)
+    near_side_turn: bool = _p(True)  # (the road model's heading is degrees off at its window's ends early on)
     own_heading: bool = _p(True)  # near side across the road model's local direction (bends), not the overall X
     # (false: across X everywhere, as the paper's tracked point)
     straightness_max_m: float = _p(0.1, 0.001, 100.0)  # [m] RMS residual off the road model; lane changers fail it

@@ -9,6 +9,11 @@ trajectories agree with filterpy's KalmanFilter and rts_smoother to 1e-9 (tested
 Each detection carries its own time (the mean firing time of its points within the revolution), and
 every prediction goes to that time: a vehicle seen early in a sweep and one seen late are each compared
 with where their track is at that instant, which removes the rotating sensor's motion skew.
+
+A near side is measured across a heading given before the vehicle's own is known (calib.detection); on a
+bend the vehicle is turned from it, and its side lies tan θ times the band's offset along the heading off
+the measured point (20-40 cm for a band 2 m ahead, 10° off). The finished track's own velocities say θ,
+and `smoothed` moves each measurement back onto the side (near_side_turn).
 """
 
 from __future__ import annotations
@@ -25,6 +30,11 @@ from calib.detection import Detections
 
 _BIG = 1e12
 _CROSS_SPEED_VAR = 2.0**2  # (m/s)², sideways speed prior of a new track once the road direction is known
+# a smoothed track's first and last velocities are a filter's, not a smoother's: on a 300 m bend at 25 m/s the
+# first is 0.5° behind the turn (1° on a 100 m bend); the turn's quadratic leaves this many out at each end
+TURN_END_SAMPLES = 3
+TURN_PASSES = 2  # `_onto_own_heading` from the measured track's velocities, then from the moved track's
+TURN_MAX = 0.5  # tan of the largest turn from the given heading that `_onto_own_heading` takes out (27°)
 
 
 _I3 = np.eye(3)
@@ -178,7 +188,7 @@ class FinishedTrack:
 
 class Track:
     def __init__(self, track_id: int, z: np.ndarray, t: float, mode: str, params,
-                 u: np.ndarray | None = None, truncated: bool = False, gen: int = 0) -> None:
+                 u: np.ndarray | None = None, truncated: bool = False, gen: int = 0, side=None) -> None:
         self.id = track_id
         self.mode = mode
         self.gen = gen
@@ -197,8 +207,10 @@ class Track:
         self.zs: deque = deque([np.asarray(z, float).copy()], maxlen=n)  # measurements (bounded)
         self.ts: deque = deque([t], maxlen=n)
         self.cut: deque = deque([truncated], maxlen=n)  # the field of view cut the vehicle
+        # (heading (3,), across (3,), band's along offset m) each near side was measured with, or None
+        self.sides: deque = deque([side], maxlen=n)
 
-    def update(self, z: np.ndarray, t: float, accel_var: float, truncated: bool = False) -> None:
+    def update(self, z: np.ndarray, t: float, accel_var: float, truncated: bool = False, side=None) -> None:
         dt = max(t - self.t, 0.0)
         self.x, self.P = kf_step(self.x, self.P, dt, accel_var, np.asarray(z, np.float64), self.R)
         self.t = t
@@ -207,19 +219,54 @@ class Track:
         self.zs.append(np.asarray(z, float).copy())
         self.ts.append(t)
         self.cut.append(truncated)
+        self.sides.append(side)
 
     def smoothed(self) -> FinishedTrack:
         """The track's measurements, off-side ones dropped (`near_side_inliers`), filtered again with the
-        same constant-velocity KalmanFilter and RTS-smoothed."""
-        zs, ts = np.array(self.zs), np.array(self.ts)
+        same constant-velocity KalmanFilter and RTS-smoothed; with near_side_turn, near sides moved onto
+        the vehicle's own heading (`_onto_own_heading`) and smoothed again."""
+        zs, ts, sides = np.array(self.zs), np.array(self.ts), list(self.sides)
         whole = ~np.array(self.cut)
         if np.count_nonzero(whole) >= 3:
-            zs, ts = zs[whole], ts[whole]
+            zs, ts, sides = zs[whole], ts[whole], [e for e, w in zip(sides, whole) if w]
         keep = near_side_inliers(zs, curved=self.params.near_side_curved)
-        zs, ts = zs[keep], ts[keep]
+        zs, ts, sides = zs[keep], ts[keep], [e for e, k in zip(sides, keep) if k]
         dts = np.maximum(np.diff(ts), 0.0)
-        xs = kf_smooth(np.ascontiguousarray(zs, np.float64), dts, self.P0, self.R, self.params.accel_sigma_mps2**2)
+        accel_var = self.params.accel_sigma_mps2**2
+        xs = kf_smooth(np.ascontiguousarray(zs, np.float64), dts, self.P0, self.R, accel_var)
+        if self.params.near_side_turn and zs.shape[0] >= 5 and all(e is not None for e in sides):
+            # the measured track turns with its error (d/ds of along · tan θ: a · κ, 1.1° for a band 2 m
+            # ahead on a 100 m bend), so θ is taken again from the moved track's velocities
+            for _ in range(TURN_PASSES):
+                moved = _onto_own_heading(zs, ts, xs[:, 3:], sides)
+                if moved is None:
+                    break
+                xs = kf_smooth(moved, dts, self.P0, self.R, accel_var)
         return FinishedTrack(self.id, xs[:, :3], xs[:, 3:], ts, self.mode, self.gen)
+
+
+def _onto_own_heading(zs: np.ndarray, ts: np.ndarray, vs: np.ndarray, sides: list) -> np.ndarray | None:
+    """zs (m, 3) near-side measurements at times ts (m,) moved onto the vehicle's own heading, or None with
+    fewer than 5 moving velocities vs (m, 3). Each was measured across a heading given (the bootstrap's X, or
+    the road model's local tangent, which early fits miss by degrees at their window's ends) from its band
+    of side points, `along` metres from the point along that heading (sides: (heading, across, along) each):
+    a vehicle turned by θ from that heading has its side tan θ · along off the band at the point. θ is the
+    track's velocity against the heading, as a quadratic in time (a smooth turn; one velocity is tenths of
+    a degree noisy)."""
+    U = np.array([e[0] for e in sides])
+    W = np.array([e[1] for e in sides])
+    a = np.array([e[2] for e in sides])
+    vu = np.einsum("ij,ij->i", vs, U)
+    vw = np.einsum("ij,ij->i", vs, W)
+    moving = np.abs(vu) >= 1.0
+    if moving.size >= 5 + 2 * TURN_END_SAMPLES:
+        moving[:TURN_END_SAMPLES] = moving[-TURN_END_SAMPLES:] = False  # the smoother's ends lag the turn
+    if np.count_nonzero(moving) < 5:
+        return None
+    tan_turn = np.clip(vw[moving] / vu[moving], -TURN_MAX, TURN_MAX)
+    t0 = ts[moving].mean()
+    fit = np.polyval(np.polyfit(ts[moving] - t0, tan_turn, 2), ts - t0)
+    return np.ascontiguousarray(zs - (np.clip(fit, -TURN_MAX, TURN_MAX) * a)[:, None] * W, np.float64)
 
 
 def near_side_inliers(zs: np.ndarray, iterations: int = 3, curved: bool = False) -> np.ndarray:
@@ -256,6 +303,13 @@ def near_side_inliers(zs: np.ndarray, iterations: int = 3, curved: bool = False)
             break
         keep = new
     return keep
+
+
+def _side(dets: Detections, j: int):
+    """(heading, across, along offset) detection j's near side was measured with, or None."""
+    if dets.side_along is None:
+        return None
+    return dets.side_heading[j], dets.side_across[j], float(dets.side_along[j])
 
 
 class Tracker:
@@ -296,7 +350,8 @@ class Tracker:
                 if cost[i, j] < _BIG:
                     trk = self.tracks[i]
                     z = feats[trk.mode] if feats[trk.mode] is not None else dets.nearest
-                    trk.update(z[j], float(t_det[j]), self.accel_var, bool(dets.truncated[j]))
+                    trk.update(z[j], float(t_det[j]), self.accel_var, bool(dets.truncated[j]),
+                               _side(dets, j) if trk.mode == "near_side" else None)
                     matched_trk.add(i)
                     matched_det.add(j)
         # death: too many frames without a detection
@@ -315,7 +370,8 @@ class Tracker:
             if j not in matched_det:
                 z = feats[mode][j]
                 alive.append(Track(next(self._ids), z, float(t_det[j]), mode, self.p, u, bool(dets.truncated[j]),
-                                   gen if mode == "near_side" else 0))
+                                   gen if mode == "near_side" else 0,
+                                   _side(dets, j) if mode == "near_side" else None))
         self.tracks = alive
         return finished
 

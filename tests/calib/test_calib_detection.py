@@ -163,7 +163,7 @@ def test_label_order_and_band_middle_match_numpy():
     for band in (np.full(counts.size, 0.0), np.full(counts.size, 0.15), rng.uniform(0.0, 0.5, counts.size)):
         q_sorted = q[np.lexsort((q, seg))]
         in_band = np.add.reduceat((q_sorted <= q_sorted[starts][seg] + band[seg]).astype(np.int64), starts)
-        lo, hi = _band_middle(q, starts, band)
+        lo, hi, _ = _band_middle(q, np.zeros_like(q), starts, band)
         np.testing.assert_array_equal(lo, q_sorted[starts + (in_band - 1) // 2])
         np.testing.assert_array_equal(hi, q_sorted[starts + in_band // 2])
 
@@ -191,3 +191,86 @@ def test_tracked_point_kernels_match_the_numpy_expressions_they_replaced():
     along, q = _along_and_q(p, uc, wc, sign, seg)
     np.testing.assert_array_equal(along, np.einsum("ij,ij->i", p, uc[seg]))
     np.testing.assert_array_equal(q, np.einsum("ij,ij->i", p, wc[seg]) * sign[seg])
+
+def _box(rng, lo, hi, n=3000):
+    """Points on the faces of the axis-aligned box lo..hi (3,) that face the sensor at the origin."""
+    lo, hi = np.asarray(lo, float), np.asarray(hi, float)
+    faces = []
+    for axis in range(3):
+        side = lo[axis] if lo[axis] > 0 else hi[axis]  # the face nearer the origin on this axis
+        if lo[axis] <= 0 <= hi[axis]:
+            continue
+        q = rng.uniform(lo, hi, (n, 3))
+        q[:, axis] = side
+        faces.append(q)
+    return np.vstack(faces)
+
+
+def _hidden_by(points, lo, hi):
+    """(n,) bool: the segment from the origin to each point crosses the box lo..hi (slab test)."""
+    lo, hi = np.asarray(lo, float), np.asarray(hi, float)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t1, t2 = lo / points, hi / points
+    t_in = np.nanmax(np.minimum(t1, t2), axis=1)
+    t_out = np.nanmin(np.maximum(t1, t2), axis=1)
+    return (t_in <= t_out) & (t_out > 0) & (t_in < 1.0 - 1e-9)
+
+
+def _scene(y_far):
+    """A truck 20-28 m up the road (x), its near side 6.6 m across, and a car 40-44.5 m up with its near side
+    y_far across, as a sensor 6 m above the road sees them: the car's points the truck hides are gone."""
+    rng = np.random.default_rng(5)
+    truck = ([20.0, 6.6, -6.0], [28.0, 9.0, -2.0])
+    car = ([40.0, y_far, -6.0], [44.5, y_far + 1.8, -4.5])
+    a = _box(rng, *truck)
+    b = _box(rng, *car)
+    b = b[~_hidden_by(b, *truck)]
+    pts = np.vstack([a, b]).astype(np.float32)
+    labels = np.repeat([0, 1], [len(a), len(b)]).astype(np.int64)
+    return pts, labels
+
+
+def _describe(pts, labels, occlusion):
+    u = np.array([1.0, 0.0, 0.0])
+    return describe_clusters(pts, np.zeros(len(pts), np.float32), labels, UP, D_ROAD, u, 5, 30.0, 0.4,
+                             occlusion=occlusion)
+
+
+def test_a_car_whose_near_side_a_nearer_truck_hides_is_truncated():
+    # seen past the truck's far top corner (azimuth atan(9 / 20) = 24.2 deg) the car's visible part begins
+    # at y = 0.45 x: its near side would be the shadow's edge, ~1 m inside the car at 40 m
+    pts, labels = _scene(17.0)
+    plain = _describe(pts, labels, False)
+    assert plain.near_side[1, 1] > 17.5 and not plain.truncated.any()
+    det = _describe(pts, labels, True)
+    assert det.truncated.tolist() == [False, True]
+
+
+def test_a_car_beside_a_nearer_truck_with_background_between_is_not_truncated():
+    # near side at atan(22 / 44.5) = 26.3 deg, 2 deg beyond the truck's edge: nothing hides it
+    pts, labels = _scene(22.0)
+    det = _describe(pts, labels, True)
+    assert det.truncated.tolist() == [False, False]
+    assert abs(det.near_side[1, 1] - 22.0) < 0.02
+
+
+def test_a_pole_just_beyond_a_clusters_end_hides_its_tracked_point_within_two_columns():
+    """A 100-column image, one ring: a pole 9.8 m out in column 50, the ground 60 m out elsewhere; a car
+    45 m out fills columns 40-47 or 40-48, its tracked point at its end; a car 112 m out beside ground that
+    is 12 % nearer in one column than in the next is not hidden."""
+    from calib.detection import _hidden_by_background
+
+    bg = np.full((1, 100), 60.0, np.float32)
+    bg[0, 50] = 9.8
+    bg[0, 20] = 103.8
+    bg[0, 21:30] = 118.0
+    cars = [np.arange(40, 48), np.arange(40, 49), np.arange(40, 49), np.arange(22, 26)]
+    ext = [47, 48, 44, 22]  # the tracked point's column: at the end, at the end, inside, at the end
+    pixel = np.concatenate(cars).astype(np.int64)
+    starts = np.cumsum([0] + [c.size for c in cars[:-1]])
+    at = np.array([int(np.flatnonzero(c == e)[0]) for c, e in zip(cars, ext)]) + starts
+    rng_m = np.array([45.0, 45.0, 45.0, 112.0])
+    out = _hidden_by_background(pixel, starts, at, bg, 2, 0.5, 0.1, rng_m)
+    # columns 48-49 beyond the first car's end hold ground; 49-50 beyond the second's the pole; the third's
+    # point is inside its outline
+    assert out.tolist() == [False, True, False, False]

@@ -8,7 +8,7 @@ from filterpy.common import Q_continuous_white_noise
 from filterpy.kalman import KalmanFilter, rts_smoother
 
 from calib.detection import Detections
-from calib.params import Wen2023Params
+from calib.params import CentrelineParams, Wen2023Params
 from calib.tracking import Track, Tracker, cv_F, cv_Q, gate_all, near_side_inliers
 
 
@@ -162,3 +162,28 @@ def test_near_side_inliers_drop_off_side_measurements():
     zs[bad, 1] += np.array([0.6, 0.4, 0.3, 0.3, 0.5, 0.7, 0.2])  # roof/front samples: always farther out
     keep = near_side_inliers(zs)
     assert not keep[bad].any() and keep.sum() == 30 - len(bad)
+
+def _bend_track(turn: bool, along_m: float) -> np.ndarray:
+    """The smoothed near side of a car on a 100 m bend at 15 m/s, 4 s (60 m), measured across a fixed
+    heading u = x (the bootstrap's) from a band of side points along_m ahead of the reported point (2 m: the
+    front corner's): each measurement lies along_m tan θ across off the side, θ the car's turn from x
+    (-17..17°). (n, 3)."""
+    p = CentrelineParams.from_overrides(near_side_turn=turn)
+    R, v = 100.0, 15.0
+    ts = np.arange(0.0, 4.0, 0.1)
+    th = (v * ts - 30.0) / R
+    side = np.column_stack([R * np.sin(th), 6.6 + R * (1 - np.cos(th)), np.full(ts.size, -6.0)])
+    u, w = np.array([1.0, 0.0, 0.0]), np.array([0.0, 1.0, 0.0])
+    zs = side + (along_m * np.tan(th))[:, None] * w
+    trk = Track(0, zs[0], ts[0], "near_side", p, u, side=(u, w, along_m))
+    for z, t in zip(zs[1:], ts[1:]):
+        trk.update(z, t, p.accel_sigma_mps2**2, side=(u, w, along_m))
+    return trk.smoothed().positions
+
+
+def test_a_near_side_measured_across_a_heading_the_car_turns_from_is_moved_onto_its_own():
+    exact = _bend_track(False, 0.0)  # the side itself, smoothed
+    assert np.abs(_bend_track(False, 2.0)[:, 1] - exact[:, 1]).max() > 0.5  # 2 m x tan 17°
+    # moved by the turn of the track's own velocities: the measured track turns with its error (a κ, 1.1°
+    # here), which a second pass takes out; what is left is the quadratic's miss of the turn at the ends
+    assert np.abs(_bend_track(True, 2.0)[:, 1] - exact[:, 1]).max() < 0.01
