@@ -79,6 +79,7 @@ class Centreline:
         self._road = RoadModel(p.road_max_tracks, window_m=p.road_window_m, reject_m=p.road_reject_m,
                                min_gen_tracks=p.road_min_gen_tracks)
         self._fit = None
+        self._candidate = None  # the last fit not adopted while none is in use (`_uncertainty_deg`)
         self._lane_m: float | None = None  # lateral offset of the reference lane's centre from the fit, m
         self._band: tuple[float, float] | None = None  # the road surface's lateral band (RoadModel.surface_band)
         self._spread = (0.0, 0.0)  # the road model's tangent spread (RoadModel.tangent_spread_deg), degrees
@@ -113,6 +114,7 @@ class Centreline:
         self._bends.clear()
         self._road.reset()
         self._fit = None
+        self._candidate = None
         self._lane_m = None
         self._band = None
         self._spread = (0.0, 0.0)
@@ -182,7 +184,9 @@ class Centreline:
         if due and ground.normal is not None and len(self._road.tracks) >= self.params.min_vehicles:
             self._unfitted = 0
             x0 = self._front.in_plane(self._x())
-            self._fit = self._adopted(self._road.fit(x0, ground.normal), ground.normal)
+            new = self._road.fit(x0, ground.normal)
+            self._fit = self._adopted(new, ground.normal)
+            self._candidate = new if self._fit is None else None
             if self._fit is not None and self._fit.tracks >= self.params.road_min_gen_tracks:
                 self._was_trusted = True
             # (only a new fit or a new trajectory moves them: not recomputed per frame)
@@ -365,7 +369,9 @@ class Centreline:
           spurious term (a 1500 m bend's curvature ending 30-40 m out: sigma 0.25° against 0.002-0.03°,
           the tangent 0.2° off for a few vehicles) or rested on fewer of them (a newer generation's first
           tens: 0.35° against 0.024°); over 60 s runs the estimate then left the 0.1° band long after it
-          had converged."""
+          had converged;
+        - a refit whose own sigma exceeds dir_gate_deg, as for a first fit (where the fit in use is itself
+          contradicted, a refit at a 200 m S-curve's inflection came with a sigma of 143° and 70° off)."""
         if new is None:
             return self._fit
         if self._fit is None:
@@ -375,6 +381,8 @@ class Centreline:
                                          > GROSS_WORSE * self._disagreement_deg(normal)):
             return self._fit
         if new.sigma_deg() > HOLD_RATIO * self._fit.sigma_deg() and not in_use_gross:
+            return self._fit
+        if new.sigma_deg() > self.params.dir_gate_deg:
             return self._fit
         return new
 
@@ -431,7 +439,8 @@ class Centreline:
         onto the wrong shape mispredicts the vehicles' own lines), less in quadrature what the directions'
         own standard error explains of it; where that disagreement is more than three times what both their
         errors explain, the bound is all of it plus two of the statistics' standard errors; before a road
-        model, the statistics' standard error.
+        model, the statistics' standard error, or as much where the last fit not adopted contradicts them
+        that grossly.
         Z: the surface's standard error at the reference lane; where the RANSAC plane lies within three
         standard errors of the surface either could be the road's, so their difference counts too. A plane
         alone pins its normal no better than its inlier band over the distance it is fitted to."""
@@ -439,6 +448,15 @@ class Centreline:
         g = self._front.ground.normal
         if self._fit is None:
             yaw_deg = self._dirs.spread_deg()
+            cand = self._candidate
+            if cand is not None and self._gross(cand, normal):
+                # the road model and the directions X comes from contradict each other grossly: either may
+                # be the wrong one (an S-curve's inflection: its drives are chords, 3° off the tangent a
+                # model of the wrong shape got right), and X may be off by all of it, or by the model's
+                # tangent's difference from X and its own sigma
+                turn_deg = angle_deg(self._front.in_plane(self._x()), self._front.in_plane(cand.tangent))
+                yaw_deg = max(yaw_deg, max(self._disagreement_deg(normal, cand), turn_deg + cand.sigma_deg())
+                              + 2.0 * yaw_deg)
         else:
             disagree_deg = self._disagreement_deg(normal)
             own_deg = float(np.sqrt(self._fit.sigma_deg() ** 2 + self._spread[0] ** 2 + self._spread[1] ** 2))

@@ -19,8 +19,9 @@ def _curves_cell(kind: str, radius_m: float, station_m: float, offset_m: float):
 
 def test_a_gross_failure_at_an_s_curves_inflection_reports_a_large_bound():
     # a 200 m S-curve, the mount inside at its inflection: the estimate ends more than a degree off (its
-    # far bend is seen only 30-50 m out, in short broken tracks; the mount outside ended 7.3 deg off in the
-    # plan's former 30 s, 0.64 in its 60 s), and the bound covers it
+    # far bend is seen only 30-50 m out, in short broken tracks). No road fit is adopted: the vehicles' drives
+    # are chords that contradict every fit by 3 deg, and X stays on them, 3.2 deg off; the last fit not
+    # adopted is 0.15 deg off, and the bound (3.24) takes its difference from X
     r = shared_run(_curves_cell("s_curve", 200.0, 240.0, -10.0), ("centreline",))["centreline"]
     assert r["ready"] and r["err_deg"] > 1.0  # the failure this test is about (if it is fixed, pick another)
     assert r["unc_deg"] >= r["err_deg"]

@@ -102,3 +102,21 @@ def test_a_refit_far_less_certain_than_the_fit_in_use_does_not_replace_it():
     assert cal._adopted(vague, normal) is sure
     cal._fit = vague
     assert cal._adopted(sure, normal) is sure
+
+
+def test_a_refit_less_certain_than_the_directions_gate_does_not_replace_a_contradicted_fit():
+    # the fit in use is the line through tracks beyond a 100 m bend's station (15.5 deg off: the vehicles'
+    # circle tangents contradict it); a refit through four trajectories on both sides is a line whose own
+    # sigma is beyond the 2 deg gate: it says less than the gate, as a first fit would, and is not taken
+    cal, normal = _calibrator_on_flat_ground()
+    for trk in _bend_tracks(100.0, 10.0, [(-40.0, -15.0), (15.0, 40.0)], n=4):
+        cal._finish_vehicle(trk, [])
+    vague = cal._road.fit(cal._front.in_plane(cal._x()), normal)
+    cal._road.reset()
+    for trk in _bend_tracks(100.0, 10.0, [(15.0, 40.0)], n=6)[3:]:
+        cal._road.add(trk.positions, trk.times)
+    wrong = cal._road.fit(cal._front.in_plane(cal._x()), normal)
+    assert vague.sigma_deg() > cal.params.dir_gate_deg and not cal._gross(vague, normal)
+    assert 15.0 < _yaw_deg(wrong.tangent) < 16.0 and cal._gross(wrong, normal)
+    cal._fit = wrong
+    assert cal._adopted(vague, normal) is wrong
