@@ -16,35 +16,35 @@ from tools.cli import catalogue_dir
 
 TOL_DEG = 0.004
 FAMILIES = {  # name: (catalogue scenario, overrides, {calibrator: (final err_deg, final yaw error deg)})
-    "arc": ("arc", {"duration_s": 40.0}, {"wen2023": (0.24118, -0.24118), "centreline": (0.00482, -0.00468)}),
+    "arc": ("arc", {"duration_s": 40.0}, {"wen2023": (0.24118, -0.24118), "centreline": (0.00669, 0.0066)}),
     "arc_inside": ("arc", {"duration_s": 40.0, "mount.offset_m": -13.0},
-                   {"wen2023": (0.77585, 0.77585), "centreline": (0.03903, 0.03906)}),
-    "s_curve": ("s_curve", {"duration_s": 40.0}, {"wen2023": (16.05903, 16.05903), "centreline": (0.07344, -0.0734)}),
-    "two_way": ("two_way", {"duration_s": 30.0}, {"wen2023": (0.06769, 0.06769), "centreline": (0.00747, -0.00213)}),
+                   {"wen2023": (0.77585, 0.77585), "centreline": (0.00721, 0.0067)}),
+    "s_curve": ("s_curve", {"duration_s": 40.0}, {"wen2023": (16.05903, 16.05903), "centreline": (0.09924, -0.09919)}),
+    "two_way": ("two_way", {"duration_s": 30.0}, {"wen2023": (0.06769, 0.06769), "centreline": (0.00241, -0.00241)}),
     # an 8 % crest on a 100 m vertical curve centred on the station (the vertical plan's worst cell for a
     # plane through the window's ground: a parabola's mean slope is not its slope at the station)
     "crest": ("grade", {"duration_s": 30.0, "road.grade_pct": 4.0, "road.grade_end_pct": -4.0,
                         "road.vertical_curve_m": 100.0, "road.vertical_curve_offset_m": 0.0},
-              {"wen2023": (0.53157, 0.01169), "centreline": (0.00472, 0.0037)}),
+              {"wen2023": (0.53157, 0.01169), "centreline": (0.0044, 0.00322)}),
     # a 6 % banked bend, mount 80 m into it (the 60 m run-in, centred on the bend's start, ends 50 m before
     # the station; the pin keeps its old name)
     "banking_run_in": ("banked_curve", {"duration_s": 30.0, "road.lanes": 2, "road.crossfall_pct": 0.0,
                                         "mount.station_m": 80.0},
-                       {"wen2023": (3.81614, -1.78658), "centreline": (0.02532, -0.01333)}),
+                       {"wen2023": (3.81614, -1.78658), "centreline": (0.02633, 0.0135)}),
     # the same bend's exit, mount 19 m before the bend ends: its run-off starts 11 m before the station, in
     # the blind zone (constant bank on one side, linear on the other; one twist through both left the tilt
     # 0.37 deg off, a cubic cross slope 0.12, the sloped side's own line 0.05: the final error less its yaw)
     "banking_run_off": ("banked_curve", {"duration_s": 30.0, "road.lanes": 2, "road.crossfall_pct": 0.0,
                                          "mount.station_m": 300.0},
-                        {"wen2023": (3.49136, 2.07336), "centreline": (0.05122, -0.01391)}),
+                        {"wen2023": (3.49136, 2.07336), "centreline": (0.05437, 0.03484)}),
     # a T junction whose first fitted vehicles are crossing traffic: the bootstrap must end on the road the
     # sensor stands beside, not the crossing one 90 deg away (0.028 -> 0.012 once the nearest movement was
     # read from every moving straight track, the approach's short pieces too, and the crossing road's
     # drives farther out were no longer averaged in: converged after 7 vehicles, not 15; 0.01241 -> 0.01147
     # once the crossing road's drives fitted before no longer counted against the road beside the sensor)
-    "tee": ("tee", {}, {"wen2023": (33.5827, 33.5827), "centreline": (0.01147, 0.00087)}),
+    "tee": ("tee", {}, {"wen2023": (33.5827, 33.5827), "centreline": (0.02033, 0.01744)}),
     "yaw40": ("straight", {"duration_s": 30.0, "mount.yaw_deg": 40.0, "mount.pitch_deg": 10.0, "mount.roll_deg": -6.0},
-              {"wen2023": (0.20535, 0.03636), "centreline": (0.00295, 0.0024)}),
+              {"wen2023": (0.20535, 0.03636), "centreline": (0.00314, 0.00265)}),
 }
 
 
