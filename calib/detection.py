@@ -389,18 +389,35 @@ def _occluded(p, starts, ext, tol_rad, margin_m, margin_share):
     near = np.empty(m)
     for k in range(m):
         end = starts[k + 1] if k + 1 < m else p.shape[0]
-        ref[k] = np.arctan2(p[starts[k], 1], p[starts[k], 0])
-        lo[k], hi[k], el_lo[k], el_hi[k], near[k] = np.inf, -np.inf, np.inf, -np.inf, np.inf
+        rx, ry = p[starts[k], 0], p[starts[k], 1]
+        ref[k] = np.arctan2(ry, rx)
+        # tangents of the angles, not the angles (an arctan per point cost as much as the detection): the
+        # azimuth about the first point's is monotonic in cross / dot while within 90° of it
+        t_lo, t_hi, z_lo, z_hi, near[k] = np.inf, -np.inf, np.inf, -np.inf, np.inf
+        wide = False
         for i in range(starts[k], end):
-            a = np.arctan2(p[i, 1], p[i, 0]) - ref[k]
-            a = (a + np.pi) % (2.0 * np.pi) - np.pi
-            rho = np.hypot(p[i, 0], p[i, 1])
-            e = np.arctan2(p[i, 2], rho)
-            lo[k] = min(lo[k], a)
-            hi[k] = max(hi[k], a)
-            el_lo[k] = min(el_lo[k], e)
-            el_hi[k] = max(el_hi[k], e)
+            x, y = p[i, 0], p[i, 1]
+            dot = rx * x + ry * y
+            rho = np.sqrt(x * x + y * y)
+            if dot <= 0.0 or rho <= 0.0:
+                wide = True  # a cluster around the sensor's foot: beyond 90°
+                break
+            t = (rx * y - ry * x) / dot
+            ez = p[i, 2] / rho
+            t_lo, t_hi = min(t_lo, t), max(t_hi, t)
+            z_lo, z_hi = min(z_lo, ez), max(z_hi, ez)
             near[k] = min(near[k], rho)
+        if wide:  # its angles, one by one
+            lo[k], hi[k], el_lo[k], el_hi[k], near[k] = np.inf, -np.inf, np.inf, -np.inf, np.inf
+            for i in range(starts[k], end):
+                a = (np.arctan2(p[i, 1], p[i, 0]) - ref[k] + np.pi) % (2.0 * np.pi) - np.pi
+                rho = np.hypot(p[i, 0], p[i, 1])
+                e = np.arctan2(p[i, 2], rho)
+                lo[k], hi[k] = min(lo[k], a), max(hi[k], a)
+                el_lo[k], el_hi[k] = min(el_lo[k], e), max(el_hi[k], e)
+                near[k] = min(near[k], rho)
+        else:
+            lo[k], hi[k], el_lo[k], el_hi[k] = np.arctan(t_lo), np.arctan(t_hi), np.arctan(z_lo), np.arctan(z_hi)
     out = np.zeros(m, np.bool_)
     for k in range(m):
         q = ext[k]
