@@ -439,8 +439,8 @@ class Centreline:
         onto the wrong shape mispredicts the vehicles' own lines), less in quadrature what the directions'
         own standard error explains of it; where that disagreement is more than three times what both their
         errors explain, the bound is all of it plus two of the statistics' standard errors; before a road
-        model, the statistics' standard error, or as much where the last fit not adopted contradicts them
-        that grossly.
+        model, the statistics' standard error, or where the road model's last fit was not adopted, its
+        disagreement with them or its tangent's difference from X plus its own sigma, whichever is more.
         Z: the surface's standard error at the reference lane; where the RANSAC plane lies within three
         standard errors of the surface either could be the road's, so their difference counts too. A plane
         alone pins its normal no better than its inlier band over the distance it is fitted to."""
@@ -449,11 +449,11 @@ class Centreline:
         if self._fit is None:
             yaw_deg = self._dirs.spread_deg()
             cand = self._candidate
-            if cand is not None and self._gross(cand, normal):
-                # the road model and the directions X comes from contradict each other grossly: either may
-                # be the wrong one (an S-curve's inflection: its drives are chords, 3° off the tangent a
-                # model of the wrong shape got right), and X may be off by all of it, or by the model's
-                # tangent's difference from X and its own sigma
+            if cand is not None:
+                # a road fit that was not adopted (contradicted by the directions, or less certain than
+                # their gate) may still be the right one: at an S-curve's inflection the drives are chords,
+                # 3-7° off the tangent a fit got within 0.3° of, and X, from them, may be off by all of the
+                # disagreement, or by the fit's tangent's difference from X and its own sigma
                 turn_deg = angle_deg(self._front.in_plane(self._x()), self._front.in_plane(cand.tangent))
                 yaw_deg = max(yaw_deg, max(self._disagreement_deg(normal, cand), turn_deg + cand.sigma_deg())
                               + 2.0 * yaw_deg)
