@@ -20,7 +20,7 @@ where the nearest sample may lie on the front face).
 
 That extreme is the vehicle's only where the vehicle's outline ends there. Seen far up its lane from a
 sensor beside a bend, a vehicle shows what sticks out beside the one ahead of it, or beside a pole or a
-sign near the sensor, and its extreme is the shadow's edge: up to a metre inside the vehicle 40-60 m out
+sign near the sensor, and its extreme is the shadow's edge: up to 1.1 m inside the vehicle 40-80 m out
 (measured against SUMO's poses at a 300 m bend's exit). With `occlusion` such a detection is `truncated`
 (the tracker leaves it out of the smoothed trajectory): its point lies at an end of its outline, and just
 beyond that end a nearer cluster or a nearer static surface (the learned background) covers its direction.
@@ -33,10 +33,10 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit
 
-# `occlusion`: a nearer cluster within this many degrees of a tracked point's direction hides the ray beside
-# it (a few columns of a 1024-2048-column sensor: a gap of background between the two is seen wider), and
-# is nearer by this many metres plus this share of the point's range (the ground beside a vehicle 100 m out
-# undulates by metres of range from column to column)
+# `occlusion`: a tracked point within this many degrees of its cluster's end, with a nearer cluster within as
+# many degrees beyond that end, lies at the nearer one's shadow (a few columns of a 1024-2048-column sensor:
+# a gap of background between the two is seen wider); nearer by this many metres plus this share of the
+# point's range (the ground beside a vehicle 100 m out undulates by metres of range from column to column)
 OCCLUSION_TOL_DEG = 0.5
 OCCLUSION_MARGIN_M = 0.5
 OCCLUSION_MARGIN_SHARE = 0.1
@@ -154,8 +154,8 @@ class Detections:
     n_points  : (m,) int64
     truncated : (m,) bool, the cluster touches the first or last beam: the field of view cuts it (a
                 vehicle right below the sensor shows only part of its roof), or (with `occlusion`) a nearer
-                cluster hides the ray beside its tracked point: either way that point is an edge of what
-                is seen, not of the vehicle
+                cluster or static surface hides the rays just beyond its tracked point: either way that
+                point is an edge of what is seen, not of the vehicle
     side_heading, side_across : (m, 3) float64 or None, the unit in-plane directions along and across which
                  the near side was measured (the heading given, the road normal × it)
     side_along : (m,) float64 or None, metres: how far along the heading the near side's band of points lies
@@ -213,9 +213,9 @@ def describe_clusters(
     road model's tangent); without it every cluster is measured across u.
     straight : the road is straight (every vehicle's side runs along u): the band shrinks with the share of
     range noise that goes across the road.
-    occlusion : a cluster whose tracked point lies at a nearer cluster's edge (in azimuth) is `truncated`:
-    a vehicle seen along its lane behind another shows only what sticks out beside it, and its near side
-    is the shadow's edge (metres inside the vehicle 50-80 m up the lane from a sensor outside a bend).
+    occlusion : a cluster whose tracked point lies at an end of its outline (in azimuth) with a nearer
+    cluster just beyond it is `truncated`: a vehicle seen along its lane behind another shows only what
+    sticks out beside it, and its near side is the shadow's edge (module docstring).
     background : optional with occlusion, (ranges (rings, columns) float32, pixel (n,) int64): the learned
     static background's range per pixel (-inf: never hit) and each point's flat pixel (< 0: none): a pole or
     a sign nearer than a vehicle hides it like a nearer vehicle does.
