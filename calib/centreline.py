@@ -79,7 +79,7 @@ class Centreline:
         self._road = RoadModel(p.road_max_tracks, window_m=p.road_window_m, reject_m=p.road_reject_m,
                                min_gen_tracks=p.road_min_gen_tracks)
         self._fit = None
-        self._candidate = None  # the last fit not adopted while none is in use (`_uncertainty_deg`)
+        self._candidate = None  # the last refit's fit where none was adopted (None without one: `_uncertainty_deg`)
         self._lane_m: float | None = None  # lateral offset of the reference lane's centre from the fit, m
         self._band: tuple[float, float] | None = None  # the road surface's lateral band (RoadModel.surface_band)
         self._spread = (0.0, 0.0)  # the road model's tangent spread (RoadModel.tangent_spread_deg), degrees
@@ -440,7 +440,8 @@ class Centreline:
         own standard error explains of it; where that disagreement is more than three times what both their
         errors explain, the bound is all of it plus two of the statistics' standard errors; before a road
         model, the statistics' standard error, or where the road model's last fit was not adopted, its
-        disagreement with them or its tangent's difference from X plus its own sigma, whichever is more.
+        disagreement with them or its tangent's difference from X plus its own sigma, whichever is more,
+        plus two of the statistics' standard errors.
         Z: the surface's standard error at the reference lane; where the RANSAC plane lies within three
         standard errors of the surface either could be the road's, so their difference counts too. A plane
         alone pins its normal no better than its inlier band over the distance it is fitted to."""

@@ -377,9 +377,9 @@ def _segment_argmin(q, starts):
 def _occluded(p, starts, ext, tol_rad, margin_m, margin_share):
     """(m,) bool per cluster (segments of p (n, 3) at starts): its point ext[k] lies within tol_rad of an
     end of the cluster's azimuth interval, and just beyond that end (within tol_rad) a nearer cluster covers
-    the point's elevation: the end is the nearer one's shadow, not the vehicle's outline. Nearer: all of it
-    by margin_m plus margin_share of the point's range. Azimuths are taken about each cluster's first point
-    (no wrap at ±π)."""
+    the point's elevation: the end is the nearer one's shadow, not the vehicle's outline. Nearer: the other
+    cluster's nearest point lies margin_m plus margin_share of the point's range nearer (horizontally).
+    Azimuths are taken about each cluster's first point (no wrap at ±π)."""
     m = starts.size
     ref = np.empty(m)
     lo = np.empty(m)
@@ -443,11 +443,11 @@ def _occluded(p, starts, ext, tol_rad, margin_m, margin_share):
 
 
 @njit(cache=True, nogil=True)
-def _hidden_by_background(pixel, starts, ext, ranges, k, margin_m, margin_share, range_ext):
-    """(m,) bool per cluster (segments of pixel (n,) at starts): its point ext[k] lies within k columns of an
-    end of the cluster's columns on the point's ring's image, and one of the k columns beyond that end holds
-    a background surface (ranges (rings, columns)) nearer than the point (range_ext (m,)) by margin_m plus
-    margin_share of its range."""
+def _hidden_by_background(pixel, starts, ext, ranges, beyond, margin_m, margin_share, range_ext):
+    """(m,) bool per cluster c (segments of pixel (n,) at starts): its point ext[c] lies within `beyond`
+    columns of an end of the cluster's columns (over all its rings), and on the point's ring one of the
+    `beyond` columns past that end holds a background surface (ranges (rings, columns)) nearer than the
+    point (range_ext (m,)) by margin_m plus margin_share of its range."""
     m = starts.size
     n_cols = ranges.shape[1]
     half = n_cols // 2
@@ -466,9 +466,9 @@ def _hidden_by_background(pixel, starts, ext, ranges, k, margin_m, margin_share,
                 hi = max(hi, d)
         limit = range_ext[c] - margin_m - margin_share * range_ext[c]
         for side, edge in ((-1, lo), (1, hi)):
-            if abs(edge) > k:
+            if abs(edge) > beyond:
                 continue
-            for j in range(1, k + 1):
+            for j in range(1, beyond + 1):
                 v = ranges[ring, (col + edge + side * j) % n_cols]
                 if np.isfinite(v) and v < limit:
                     out[c] = True

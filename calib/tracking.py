@@ -206,7 +206,7 @@ class Track:
         n = params.max_track_steps
         self.zs: deque = deque([np.asarray(z, float).copy()], maxlen=n)  # measurements (bounded)
         self.ts: deque = deque([t], maxlen=n)
-        self.cut: deque = deque([truncated], maxlen=n)  # the field of view cut the vehicle
+        self.cut: deque = deque([truncated], maxlen=n)  # the field of view or a nearer object cut the vehicle
         # (heading (3,), across (3,), band's along offset m) each near side was measured with, or None
         self.sides: deque = deque([side], maxlen=n)
 
@@ -224,7 +224,8 @@ class Track:
     def smoothed(self) -> FinishedTrack:
         """The track's measurements, off-side ones dropped (`near_side_inliers`), filtered again with the
         same constant-velocity KalmanFilter and RTS-smoothed; with near_side_turn, near sides moved onto
-        the vehicle's own heading (`_onto_own_heading`) and smoothed again."""
+        the vehicle's own heading (`_onto_own_heading`) and smoothed again, where every kept measurement
+        carries the heading it was measured across (else the track stays as measured)."""
         zs, ts, sides = np.array(self.zs), np.array(self.ts), list(self.sides)
         whole = ~np.array(self.cut)
         if np.count_nonzero(whole) >= 3:

@@ -163,9 +163,14 @@ def test_label_order_and_band_middle_match_numpy():
     for band in (np.full(counts.size, 0.0), np.full(counts.size, 0.15), rng.uniform(0.0, 0.5, counts.size)):
         q_sorted = q[np.lexsort((q, seg))]
         in_band = np.add.reduceat((q_sorted <= q_sorted[starts][seg] + band[seg]).astype(np.int64), starts)
-        lo, hi, _ = _band_middle(q, np.zeros_like(q), starts, band)
+        along = rng.uniform(-3.0, 3.0, q.size)
+        lo, hi, band_along = _band_middle(q, along, starts, band)
         np.testing.assert_array_equal(lo, q_sorted[starts + (in_band - 1) // 2])
         np.testing.assert_array_equal(hi, q_sorted[starts + in_band // 2])
+        # the band's mean along-coordinate: over the points within the band of their segment's minimum
+        inside = q <= np.minimum.reduceat(q, starts)[seg] + band[seg]
+        np.testing.assert_allclose(band_along, np.bincount(seg, along * inside) / np.bincount(seg, inside),
+                                   rtol=0, atol=1e-12)
 
 
 def test_tracked_point_kernels_match_the_numpy_expressions_they_replaced():
@@ -274,3 +279,26 @@ def test_a_pole_just_beyond_a_clusters_end_hides_its_tracked_point_within_two_co
     # columns 48-49 beyond the first car's end hold ground; 49-50 beyond the second's the pole; the third's
     # point is inside its outline
     assert out.tolist() == [False, True, False, False]
+
+
+def test_a_pole_beside_a_cars_end_truncates_it_through_describe_clusters():
+    """The background test is handed each point's pixel in the input order; describe_clusters sorts the
+    points by label. Two cars (labels given in reverse, interleaved order), one ring of 100 columns: the
+    first fills columns 40-47 with its tracked (nearest) point in column 47 and a pole 9.8 m out in column
+    49; the second fills columns 10-17 beside ground 60 m out."""
+    x = np.array([45.0] * 8 + [44.0] * 8)
+    y = np.arange(16.0) * 0.1
+    pts = np.column_stack([x, y, np.full(16, -5.0)]).astype(np.float32)
+    pts[7, 0] = 43.0  # the first car's nearest point, at its end (column 47)
+    pts[15, 0] = 43.5  # the second car's nearest point, inside its outline (column 17 is its end; see below)
+    cols = np.r_[np.arange(40, 48), np.arange(10, 18)]
+    cols[15] = 13  # the second car's nearest point sits in column 13, 4 columns inside its end
+    labels = np.r_[np.full(8, 1), np.full(8, 0)].astype(np.int64)
+    perm = np.random.default_rng(2).permutation(16)
+    bg = np.full((1, 100), 60.0, np.float32)
+    bg[0, 49] = 9.8
+    bg[0, 19] = 9.8  # a pole beside the second car's end, which its tracked point is not at
+    det = describe_clusters(pts[perm], np.zeros(16, np.float32), labels[perm], UP, D_ROAD, None, 5, 30.0, 0.4,
+                            occlusion=True, background=(bg, cols[perm].astype(np.int64)))
+    # clusters come out by label: label 0 (the second car) first
+    assert det.truncated.tolist() == [False, True]
