@@ -116,8 +116,14 @@ class RoadSurface:
             return
         if self._axes is None:
             self._axes = np.vstack([fit.x, fit.y, cross3(fit.x, fit.y)])
+        r = q @ self._axes.T
+        # across the road along the road's normal, not along l: a banked bend's height is its cross slope
+        # times the distance from the lanes' curves, which l overstates by 1 / cos φ where the road runs
+        # at φ to the frame's x (l κ² s² / 2 on a bend), and the plane's terms read that as a cross slope
+        # a few tenths of a percent shallow (a 6 % bank on a 300 m bend: 0.01-0.02° of roll). l cos φ is
+        # that distance but for terms in s alone, which the grade's take up
+        r[:, 1] *= np.abs(fit.heading(q) @ self._axes[0])
         if self._coef is not None:
-            r = q @ self._axes.T
             near = np.abs(r[:, 2] - _monomials(r[:, 0], r[:, 1]) @ self._coef) < self.gate_m
             # a surface that most of the carriageway's points miss is wrong (an early frame's plane was
             # not the road): frames in a row like that start it again
@@ -125,15 +131,14 @@ class RoadSurface:
             if self._missed >= 3:
                 self.reset()
                 return
-            q = q[near]
+            q, r = q[near], r[near]
         else:
             plane = ransac_plane(q, 50, self.inlier_m, 45.0, self.rng)
             if plane is None:
                 return
-            q = q[plane.inliers]
+            q, r = q[plane.inliers], r[plane.inliers]
         if q.shape[0] < 3:
             return
-        r = q @ self._axes.T
         A = _monomials(r[:, 0], r[:, 1])
         for side, m in enumerate((r[:, 0] < 0.0, r[:, 0] >= 0.0)):
             if m.any():
