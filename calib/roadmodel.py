@@ -293,8 +293,11 @@ def _ill_conditioned(M: np.ndarray):
 
 
 _KINK = (3, 4, 8, 9, 10, 11)  # the columns that carry s0
+REJECT_PASSES = 12  # `RoadModel._fit_once`: solves that judge the trajectories against the shape
+ONE_BY_ONE = 8  # the first of them leave out only the worst of several misfits
 INFLUENCE_RATIO = 2.0  # `_drop_influential`: a misfit this many times the median's goes where
 INFLUENCE_GAIN = 1.5  # the others' median misfit falls by this factor without it
+INFLUENCE_SIGMA = 4.0  # and the tangent's sigma grows by at most this factor (not a shape the rest cannot pin)
 _ARC_MAX = 0.9  # (k u)² beyond which `_arc` stops bending (72° round a circle: no road in a window does)
 ARC_ITERATIONS = 4  # refits with the jump's arcs bent to the last fit's curvatures (`RoadModel._fit_once`)
 _ACROSS = (2, 4, 6, 9, 11)  # the columns that vary with a lane's offset
@@ -477,7 +480,7 @@ class RoadModel:
         # ties the two sides' lateral positions together across the zone
         groups = _join_across_station(sel)
         keep = np.ones(len(groups), bool)
-        for _ in range(4):
+        for npass in range(REJECT_PASSES):
             res = self._solve(_merged(sel, groups, keep), w)
             if res is None:
                 return None
@@ -492,6 +495,14 @@ class RoadModel:
                 groups = [groups[k] for k in kept] + halves
                 keep = np.concatenate([new[kept], np.ones(len(halves), bool)])
                 continue
+            going = np.flatnonzero(keep & ~new)
+            if going.size > 1 and npass < ONE_BY_ONE:
+                # only the worst misfit goes: a far outlier pulls the shape until good trajectories misfit
+                # it too (a bend's entry: one track turning at 87 m bent the first fit's jump 18 m before the
+                # station, and the only straight approach went with it, 30 cm off)
+                new = new.copy()
+                new[going] = True
+                new[going[np.argmax(rms[going])]] = False
             if np.count_nonzero(new) < 3 or np.array_equal(new, keep):
                 break
             keep = new
@@ -508,11 +519,14 @@ class RoadModel:
             if np.allclose(bent, kappa, rtol=0.02, atol=1e-5) and (kappa == _NO_ARC or prior[2] != _NO_ARC):
                 break
             prior, kappa = (coef, s0, kappa), bent
-            res = self._solve(tracks, w, kappa, prior)
+            # the same shape on arcs: terms may leave, none enters (a stepwise entry on the arcs' columns
+            # took a curvature ending 19 m out beside lane terms at a bend's entry, its tangent's sigma 2°)
+            res = self._solve(tracks, w, kappa, prior, shape=res[6] if bent != _NO_ARC else None)
             if res is None:
                 return None
             coef, s0 = res[0], res[4]
-        res = self._solve(self._trimmed(tracks, coef, s0, kappa), w, kappa, (coef, s0, kappa))
+        res = self._solve(self._trimmed(tracks, coef, s0, kappa), w, kappa, (coef, s0, kappa),
+                          shape=res[6] if kappa != _NO_ARC else None)
         if res is None:
             return None
         coef, slope, sigma, resid, s0, used, cols = res
@@ -543,7 +557,8 @@ class RoadModel:
                 return keep, res
             rms_alt = _group_rms(merged, alt[0], alt[4])
             if not (INFLUENCE_GAIN * np.median(rms_alt[others]) <= np.median(rms[others])
-                    and np.all(rms_alt[worst] > self._reject_limit(rms_alt[others]))):
+                    and np.all(rms_alt[worst] > self._reject_limit(rms_alt[others]))
+                    and alt[2] <= INFLUENCE_SIGMA * res[2]):
                 return keep, res
             keep, res = trial, alt
 
@@ -567,9 +582,11 @@ class RoadModel:
             out.append((s[m], l[m]) if np.count_nonzero(m) >= 4 else (s, l))
         return out
 
-    def _solve(self, tracks, window_m: float, kappa: tuple = _NO_ARC, prior: tuple | None = None):
+    def _solve(self, tracks, window_m: float, kappa: tuple = _NO_ARC, prior: tuple | None = None,
+               shape: tuple[int, ...] | None = None):
         """Least squares with per-trajectory offsets profiled out, over positions within window_m of the
-        station: (coef (12,), slope at s = 0, its sigma, rms residual, s0, trajectories, columns used).
+        station: (coef (12,), slope at s = 0, its sigma, rms residual, s0, trajectories, columns used);
+        shape : the columns to fit (none enters; the refits on a fit's arcs), else chosen as below.
 
         The slope is always fitted; the shape terms enter one at a time, the most significant first, while
         one is significant (|t| > t_enter, cluster-robust): a straight road keeps the line's variance, and
@@ -681,7 +698,12 @@ class RoadModel:
             b = max(abs(best[0][cols.index(k)] / scale[k]) for k in bases)
             kappa = 6.0 * b * window_m if bases[0] == 5 else 2.0 * b
             return 0.5 * kappa**2 * np.ptp(lbars) * window_m**2 >= _ACROSS_MIN_M
-        while len(cols) < min(Phi.shape[1], max_cols):
+        if shape is not None:  # the columns given, none entering (the jump placed again below)
+            cols, placed = list(shape), False
+            best = self._ls(A, L, starts, cols)
+            if best is None:
+                return None
+        while shape is None and len(cols) < min(Phi.shape[1], max_cols):
             trials = []
             for c in range(Phi.shape[1]):
                 # a term across the road only beside its own (a lane's curvature is the road's, changed
@@ -749,6 +771,20 @@ class RoadModel:
                     and (found[1][2] @ found[1][2]) * (1.0 + 4.0 / n) ** added < best[2] @ best[2]):
                 s0, best, s0_spread = found
                 cols = trial
+        # a bend's entry or exit: a curvature on one side of a place only, the station's side straight or
+        # on the bend. Judged at s0 = 0 before it is placed, it looks less like a bend ending 20 m out than
+        # a curvature everywhere does, and s² then entered with s³ and s⁴ beside it (a 300 m bend's exit:
+        # 0.16° off, with a sigma of 0.02°). The one-sided curvature placed replaces such a shape of global
+        # terms where its SSE is lower, four per-trajectory variances charged per parameter it adds (or
+        # credited per parameter it saves; its place is one)
+        if not any(c in cols for c in _KINK) and any(c in cols for c in (1,) + _GLOBAL_HIGH):
+            for side in (8, 10):
+                trial = [0, side]
+                found = place(trial)
+                if found is not None and (found[1][2] @ found[1][2]) * (1.0 + 4.0 / n) ** (
+                        len(trial) + 1 - len(cols)) < best[2] @ best[2]:
+                    s0, best, s0_spread = found
+                    cols = trial
         # a curvature on both sides of a jump (s² beside it) is the shape of one curvature before s0 and
         # another after it (the same fit); where one of those is not significant, the road is straight on
         # that side (a bend's entry or exit the stepwise entry took as s² and a sign change), and the

@@ -18,14 +18,15 @@ from sim.world.traffic import TrafficSim
 from tools.cli import catalogue_dir, find_scenario
 
 
-def shared_run(scenario: Scenario, calibrators: tuple[str, ...]) -> dict[str, dict]:
-    """{name: {"err_deg", "yaw_err_deg", "unc_deg", "vehicles", "ready"}} after the scenario's last frame
-    (yaw_err_deg: estimated minus true yaw, Z-Y-X Euler, degrees)."""
+def shared_run(scenario: Scenario, calibrators: tuple[str, ...], settled_after: int = 20) -> dict[str, dict]:
+    """{name: {"err_deg", "yaw_err_deg", "unc_deg", "vehicles", "ready", "worst_settled_deg"}} after the
+    scenario's last frame (yaw_err_deg: estimated minus true yaw, Z-Y-X Euler, degrees; worst_settled_deg:
+    the largest error once `settled_after` vehicles were fitted, what "converged within" that many judges)."""
     sc = with_native_sensor(scenario)
     world = build_world(sc, seeds(sc.seed))
     cals = {name: make_calibrator(name, **{"seed": sc.seed, **sc.calibrator.params}) for name in calibrators}
     period = 1.0 / sc.sensor.rate_hz
-    last = {}
+    last, worst = {}, {}
     try:
         with TrafficSim(sc, world.network, seed=sc.seed) as traffic:
             t0 = traffic.time_s
@@ -44,10 +45,13 @@ def shared_run(scenario: Scenario, calibrators: tuple[str, ...]) -> dict[str, di
                 for name, cal in cals.items():
                     e = cal.update(Scan(points=f.points_sensor, time=f.time_s, stamp=t_run, ring=f.ring))
                     last[name] = (e, R_true)
+                    if e.ready and e.vehicles_fitted >= settled_after:
+                        worst[name] = max(worst.get(name, 0.0), geodesic_deg(e.R, R_true))
     finally:
         world.lidar.close()
     return {name: {"err_deg": geodesic_deg(e.R, R), "yaw_err_deg": _yaw_deg(e.R) - _yaw_deg(R),
-                   "unc_deg": e.uncertainty_deg, "vehicles": e.vehicles_fitted, "ready": e.ready}
+                   "unc_deg": e.uncertainty_deg, "vehicles": e.vehicles_fitted, "ready": e.ready,
+                   "worst_settled_deg": worst.get(name, math.inf)}
             for name, (e, R) in last.items()}
 
 

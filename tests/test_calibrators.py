@@ -27,16 +27,18 @@ FAMILIES = {  # name: (catalogue scenario, overrides, {calibrator: (final err_de
                         "road.vertical_curve_m": 100.0, "road.vertical_curve_offset_m": 0.0},
               {"wen2023": (0.53157, 0.01169), "centreline": (0.0044, 0.00322)}),
     # a 6 % banked bend, mount 80 m into it (the 60 m run-in, centred on the bend's start, ends 50 m before
-    # the station; the pin keeps its old name)
+    # the station; the pin keeps its old name; 0.026 -> 0.019 once the surface's cross slope was read across
+    # the lanes' curves, not along l)
     "banking_run_in": ("banked_curve", {"duration_s": 30.0, "road.lanes": 2, "road.crossfall_pct": 0.0,
                                         "mount.station_m": 80.0},
-                       {"wen2023": (3.81614, -1.78658), "centreline": (0.02633, 0.0135)}),
+                       {"wen2023": (3.81614, -1.78658), "centreline": (0.01877, 0.01384)}),
     # the same bend's exit, mount 19 m before the bend ends: its run-off starts 11 m before the station, in
     # the blind zone (constant bank on one side, linear on the other; one twist through both left the tilt
-    # 0.37 deg off, a cubic cross slope 0.12, the sloped side's own line 0.05: the final error less its yaw)
+    # 0.37 deg off, a cubic cross slope 0.12, the sloped side's own line 0.05: the final error less its yaw;
+    # yaw 0.035 -> 0.043 with the exit's one-sided curvature preferred to global terms: its last refit)
     "banking_run_off": ("banked_curve", {"duration_s": 30.0, "road.lanes": 2, "road.crossfall_pct": 0.0,
                                          "mount.station_m": 300.0},
-                        {"wen2023": (3.49136, 2.07336), "centreline": (0.05437, 0.03484)}),
+                        {"wen2023": (3.49136, 2.07336), "centreline": (0.0568, 0.04254)}),
     # a T junction whose first fitted vehicles are crossing traffic: the bootstrap must end on the road the
     # sensor stands beside, not the crossing one 90 deg away (0.028 -> 0.012 once the nearest movement was
     # read from every moving straight track, the approach's short pieces too, and the crossing road's
@@ -95,6 +97,17 @@ def test_straight_drives_past_a_bend_exit_are_no_mount_change():
                                  "road.bidirectional": False, "mount.station_m": 300.0})
     r = shared_run(sc, ("centreline",))["centreline"]
     assert r["ready"] and r["vehicles"] >= 10 and r["err_deg"] < 0.1 * exit_turn_deg, r
+
+
+def test_a_bend_exit_20_m_out_stays_a_bend_that_ends_there():
+    # the crossfall plan's 300 m bend with 2.5 % crossfall, one way, the mount 19 m before the bend ends
+    # (seed 2): judged at the station before it was placed, the exit looked less like a curvature ending
+    # 20 m out than like one everywhere, and refits took s² with s³ and s⁴ beside it, 0.19° off on 1-2 cm
+    # residuals, 42 vehicles in. The plan's pass: within 0.1° from the 20th vehicle on
+    sc = plan_cell("crossfall", {"road.crossfall_pct": 2.5, "road.superelevation_pct": 0.0,
+                                 "road.bidirectional": False, "mount.station_m": 300.0}, seed_index=1)
+    r = shared_run(sc, ("centreline",))["centreline"]
+    assert r["ready"] and r["worst_settled_deg"] <= 0.1, r
 
 
 def test_heavy_rain_shortens_every_track_and_the_road_is_still_found():
