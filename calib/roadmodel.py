@@ -294,10 +294,10 @@ def _ill_conditioned(M: np.ndarray):
 
 _KINK = (3, 4, 8, 9, 10, 11)  # the columns that carry s0
 REJECT_PASSES = 12  # `RoadModel._fit_once`: solves that judge the trajectories against the shape
-ONE_BY_ONE = 8  # the first of them leave out only the worst of several misfits
+ONE_BY_ONE_PASSES = 8  # the first of them leave out only the worst of several misfits
 INFLUENCE_RATIO = 2.0  # `_drop_influential`: a misfit this many times the median's goes where
 INFLUENCE_GAIN = 1.5  # the others' median misfit falls by this factor without it
-INFLUENCE_SIGMA = 4.0  # and the tangent's sigma grows by at most this factor (not a shape the rest cannot pin)
+INFLUENCE_SIGMA_RATIO = 4.0  # and the tangent's sigma grows by at most this factor (not a shape the rest cannot pin)
 _ARC_MAX = 0.9  # (k u)² beyond which `_arc` stops bending (72° round a circle: no road in a window does)
 ARC_ITERATIONS = 4  # refits with the jump's arcs bent to the last fit's curvatures (`RoadModel._fit_once`)
 _ACROSS = (2, 4, 6, 9, 11)  # the columns that vary with a lane's offset
@@ -496,16 +496,19 @@ class RoadModel:
                 keep = np.concatenate([new[kept], np.ones(len(halves), bool)])
                 continue
             going = np.flatnonzero(keep & ~new)
-            if going.size > 1 and npass < ONE_BY_ONE:
+            if going.size > 1 and npass < ONE_BY_ONE_PASSES:
                 # only the worst misfit goes: a far outlier pulls the shape until good trajectories misfit
                 # it too (a bend's entry: one track turning at 87 m bent the first fit's jump 18 m before the
                 # station, and the only straight approach went with it, 30 cm off)
-                new = new.copy()
                 new[going] = True
                 new[going[np.argmax(rms[going])]] = False
             if np.count_nonzero(new) < 3 or np.array_equal(new, keep):
                 break
             keep = new
+        else:  # out of passes: the fit of the trajectories kept last
+            res = self._solve(_merged(sel, groups, keep), w)
+            if res is None:
+                return None
         keep, res = self._drop_influential(sel, groups, keep, res, w)
         coef, s0 = res[0], res[4]
         # the jump's columns are parabolas until a fit says how curved its sides are; then circles of
@@ -541,7 +544,8 @@ class RoadModel:
         go). A few tracks off the road's line pull a shape of several terms their way until their misfit
         is within four times that of the better quarter (`_reject_limit`), which the pull has inflated too
         (a 1500 m bend's fits took a curvature ending 40 m out: 0.13 m RMS, 0.14 deg; 0.015 m, 0.036 deg
-        without the tracks that misfit it by 0.33 m)."""
+        without the tracks that misfit it by 0.33 m). The fit without them may be at most INFLUENCE_SIGMA_RATIO
+        times less certain: a shape the rest cannot pin is no better (one had a tangent sigma of 41°)."""
         merged = [_merge(sel, g) for g in groups]
         while True:
             rms = _group_rms(merged, res[0], res[4])
@@ -558,7 +562,7 @@ class RoadModel:
             rms_alt = _group_rms(merged, alt[0], alt[4])
             if not (INFLUENCE_GAIN * np.median(rms_alt[others]) <= np.median(rms[others])
                     and np.all(rms_alt[worst] > self._reject_limit(rms_alt[others]))
-                    and alt[2] <= INFLUENCE_SIGMA * res[2]):
+                    and alt[2] <= INFLUENCE_SIGMA_RATIO * res[2]):
                 return keep, res
             keep, res = trial, alt
 
@@ -594,7 +598,8 @@ class RoadModel:
         The first curvature jump to enter is put in its place s0 at once (it lies in the blind zone as often
         as not: the headings on both sides fix it), and terms that are no longer significant then leave.
         Last, a cubic gives way to a sign change of the curvature placed in the data's gap around the
-        station where that fits better for its terms (an inflection the blind zone hides)."""
+        station where that fits better for its terms (an inflection the blind zone hides), and curvatures
+        everywhere without a jump to a curvature on one side of a place (a bend's entry or exit) likewise."""
         if len(tracks) < 3:
             return None
         lbars = np.array([_lane_offset(s, l, prior) for s, l in tracks])
@@ -698,11 +703,17 @@ class RoadModel:
             b = max(abs(best[0][cols.index(k)] / scale[k]) for k in bases)
             kappa = 6.0 * b * window_m if bases[0] == 5 else 2.0 * b
             return 0.5 * kappa**2 * np.ptp(lbars) * window_m**2 >= _ACROSS_MIN_M
-        if shape is not None:  # the columns given, none entering (the jump placed again below)
-            cols, placed = list(shape), False
-            best = self._ls(A, L, starts, cols)
-            if best is None:
-                return None
+        if shape is not None:  # the columns given, none entering; a jump among them placed at once
+            cols, placed = list(shape), True
+            if any(c in cols for c in _KINK):
+                found = place(cols)
+                if found is None:
+                    return None
+                s0, best, s0_spread = found
+            else:
+                best = self._ls(A, L, starts, cols)
+                if best is None:
+                    return None
         while shape is None and len(cols) < min(Phi.shape[1], max_cols):
             trials = []
             for c in range(Phi.shape[1]):
@@ -763,7 +774,7 @@ class RoadModel:
         # jump being judged at s0 = 0 before it is placed. The sign change placed in the gap replaces them
         # where its SSE is lower, four per-trajectory variances charged per parameter it adds (as the
         # place is judged; the jump's place is one)
-        if 5 in cols and 3 not in cols:
+        if shape is None and 5 in cols and 3 not in cols:
             trial = [c for c in cols if c != 5 and c not in _KINK] + [3]
             added = len(trial) + 1 - len(cols) - any(c in _KINK for c in cols)
             found = place(trial)
@@ -777,19 +788,19 @@ class RoadModel:
         # 0.16° off, with a sigma of 0.02°). The one-sided curvature placed replaces such a shape of global
         # terms where its SSE is lower, four per-trajectory variances charged per parameter it adds (or
         # credited per parameter it saves; its place is one)
-        if not any(c in cols for c in _KINK) and any(c in cols for c in (1,) + _GLOBAL_HIGH):
-            for side in (8, 10):
-                trial = [0, side]
-                found = place(trial)
-                if found is not None and (found[1][2] @ found[1][2]) * (1.0 + 4.0 / n) ** (
-                        len(trial) + 1 - len(cols)) < best[2] @ best[2]:
+        if shape is None and not any(c in cols for c in _KINK) and any(c in cols for c in (1,) + _GLOBAL_HIGH):
+            sides = [(f[1][2] @ f[1][2], side, f) for side in (8, 10) if (f := place([0, side])) is not None]
+            if sides:
+                sse, side, found = min(sides, key=lambda e: e[0])
+                if sse * (1.0 + 4.0 / n) ** (3 - len(cols)) < best[2] @ best[2]:  # [0, side] and its place
                     s0, best, s0_spread = found
-                    cols = trial
+                    cols = [0, side]
         # a curvature on both sides of a jump (s² beside it) is the shape of one curvature before s0 and
         # another after it (the same fit); where one of those is not significant, the road is straight on
         # that side (a bend's entry or exit the stepwise entry took as s² and a sign change), and the
         # other is the one `_jump_design` bends onto an arc
-        if 1 in cols and any(c in (3, 8, 10) for c in cols) and not any(c in (2, 4, 9, 11) for c in cols):
+        if shape is None and 1 in cols and any(c in (3, 8, 10) for c in cols) and not any(
+                c in (2, 4, 9, 11) for c in cols):
             trial = [c for c in cols if c not in (1, 3, 8, 10)] + [8, 10]
             res = self._ls(centred(s0) / scale, L, starts, trial) if len(trial) == len(cols) else None
             if res is not None:

@@ -467,14 +467,15 @@ def test_a_bend_seen_on_one_side_of_the_station_is_extrapolated_on_its_circle(ra
 def test_a_banked_bends_cross_slope_is_read_across_its_lanes_curves(radius_m):
     # a 6 % bank on a 300 m bend: the height is the cross slope times the distance across the lanes' curves
     # (normal to them), and ground is seen 15-30 m either side of the station, 4-11 m out. Along l that
-    # distance is shorter by l κ² s² / 2 (1.8 cm 30 m out, 11 m across), which the plane's terms read as a
-    # cross slope 0.3 % shallow. Noise-free points, so what remains is the model's
+    # distance is longer by l κ² s² / 2 (5.5 cm 30 m out and 11 m across), which the plane's terms read as a
+    # cross slope 0.3 % shallow: 0.009° at the reference lane. 5 mm of height noise on 24,000 points leaves
+    # the cross slope a sigma of 1.6e-5 (0.0009°); the shape's parabola standing in for the circle 0.0005°
     rng = np.random.default_rng(3)
-    q, kappa, n = 0.06, 1.0 / radius_m, 12000
+    q, kappa, n = 0.06, 1.0 / radius_m, 24000
     s = rng.uniform(15.0, 30.0, n) * rng.choice([-1.0, 1.0], n)
     l = rng.uniform(4.0, 11.0, n)
     across = np.sign(kappa) * (1.0 / abs(kappa) - np.hypot(s, 1.0 / abs(kappa) - np.sign(kappa) * l))
-    pts = np.column_stack([s, l, -6.0 + q * across])
+    pts = np.column_stack([s, l, -6.0 + q * across + rng.normal(0.0, 0.005, n)])
     coef = np.zeros(12)
     coef[1] = 0.5 * kappa  # the shape through the sensor's foot: l = κ s² / 2 (its heading turns by κ s)
     bend = RoadFit(X, 0.0, 3, 0, 0.0, X, np.array([0.0, 1.0, 0.0]), coef, 0.0, 50.0, (0, 1))
@@ -484,4 +485,4 @@ def test_a_banked_bends_cross_slope_is_read_across_its_lanes_curves(radius_m):
     n_true = np.array([0.0, -q, 1.0]) / np.hypot(q, 1.0)  # the gradient at the station, 6 m out
     n = surface.normal_at(np.array([0.0, 6.0, -6.0]))
     err_deg = np.degrees(np.arctan2(np.linalg.norm(np.cross(n, n_true)), n @ n_true))
-    assert err_deg < 0.002  # 0.0005: the shape's parabola stands in for the circle; 0.009 along l
+    assert err_deg < 0.0005 + 3 * 0.0009
