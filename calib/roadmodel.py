@@ -787,7 +787,9 @@ class RoadModel:
         # a curvature everywhere does, and s² then entered with s³ and s⁴ beside it (a 300 m bend's exit:
         # 0.16° off, with a sigma of 0.02°). The one-sided curvature placed replaces such a shape of global
         # terms where its SSE is lower, four per-trajectory variances charged per parameter it adds (or
-        # credited per parameter it saves; its place is one)
+        # credited per parameter it saves; its place is one). Its shape is the slope and that curvature alone:
+        # terms across the road go with the global ones, and the arcs' refits (`_one_sided_bend`) bend it
+        # onto each lane's own circle instead
         if shape is None and not any(c in cols for c in _KINK) and any(c in cols for c in (1,) + _GLOBAL_HIGH):
             sides = [(f[1][2] @ f[1][2], side, f) for side in (8, 10) if (f := place([0, side])) is not None]
             if sides:
