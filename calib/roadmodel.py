@@ -297,7 +297,8 @@ REJECT_PASSES = 12  # `RoadModel._fit_once`: solves that judge the trajectories 
 ONE_BY_ONE_PASSES = 8  # the first of them leave out only the worst of several misfits
 INFLUENCE_RATIO = 2.0  # `_drop_influential`: a misfit this many times the median's goes where
 INFLUENCE_GAIN = 1.5  # the others' median misfit falls by this factor without it
-INFLUENCE_SIGMA_RATIO = 4.0  # and the tangent's sigma grows by at most this factor (not a shape the rest cannot pin)
+# and the tangent's sigma grows by at most this factor (not a shape the rest cannot pin)
+INFLUENCE_SIGMA_RATIO = 4.0
 _ARC_MAX = 0.9  # (k u)² beyond which `_arc` stops bending (72° round a circle: no road in a window does)
 ARC_ITERATIONS = 4  # refits with the jump's arcs bent to the last fit's curvatures (`RoadModel._fit_once`)
 _ACROSS = (2, 4, 6, 9, 11)  # the columns that vary with a lane's offset
@@ -544,8 +545,9 @@ class RoadModel:
         go). A few tracks off the road's line pull a shape of several terms their way until their misfit
         is within four times that of the better quarter (`_reject_limit`), which the pull has inflated too
         (a 1500 m bend's fits took a curvature ending 40 m out: 0.13 m RMS, 0.14 deg; 0.015 m, 0.036 deg
-        without the tracks that misfit it by 0.33 m). The fit without them may be at most INFLUENCE_SIGMA_RATIO
-        times less certain: a shape the rest cannot pin is no better (one had a tangent sigma of 41°)."""
+        without the tracks that misfit it by 0.33 m). The fit without them may be at most
+        INFLUENCE_SIGMA_RATIO times less certain: a shape the rest cannot pin is no better (one had a tangent
+        sigma of 41°)."""
         merged = [_merge(sel, g) for g in groups]
         while True:
             rms = _group_rms(merged, res[0], res[4])
@@ -790,7 +792,8 @@ class RoadModel:
         # credited per parameter it saves; its place is one). Its shape is the slope and that curvature alone:
         # terms across the road go with the global ones, and the arcs' refits (`_one_sided_bend`) bend it
         # onto each lane's own circle instead
-        if shape is None and not any(c in cols for c in _KINK) and any(c in cols for c in (1,) + _GLOBAL_HIGH):
+        if shape is None and not any(c in cols for c in _KINK) and any(
+                c in cols for c in (1,) + _GLOBAL_HIGH):
             sides = [(f[1][2] @ f[1][2], side, f) for side in (8, 10) if (f := place([0, side])) is not None]
             if sides:
                 sse, side, found = min(sides, key=lambda e: e[0])

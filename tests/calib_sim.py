@@ -18,10 +18,12 @@ from sim.world.traffic import TrafficSim
 from tools.cli import catalogue_dir, find_scenario
 
 
-def shared_run(scenario: Scenario, calibrators: tuple[str, ...], settled_after_vehicles: int = 20) -> dict[str, dict]:
+def shared_run(scenario: Scenario, calibrators: tuple[str, ...],
+               settled_after_vehicles: int = 20) -> dict[str, dict]:
     """{name: {"err_deg", "yaw_err_deg", "unc_deg", "vehicles", "ready", "worst_settled_deg"}} after the
     scenario's last frame (yaw_err_deg: estimated minus true yaw, Z-Y-X Euler, degrees; worst_settled_deg:
-    the largest error once `settled_after_vehicles` vehicles were fitted, what "converged within" that many judges)."""
+    the largest error once `settled_after_vehicles` vehicles were fitted, what "converged within" that many
+    judges)."""
     sc = with_native_sensor(scenario)
     world = build_world(sc, seeds(sc.seed))
     cals = {name: make_calibrator(name, **{"seed": sc.seed, **sc.calibrator.params}) for name in calibrators}
