@@ -29,6 +29,10 @@ from calib.tracking import FinishedTrack, Tracker
 
 _MIN_VEHICLE_HEIGHT_M = 0.4  # a cluster whose top is lower is road-surface noise, not a vehicle
 RELEARN = "background relearn"
+# the road plane needs this many background points; where fewer lie within ground_max_range_m (a VLP-16
+# Hi-Res 12 m up: its lowest beam, at -10°, meets the ground 68 m out, and 73 points of pole and clutter
+# lie within 60 m), the nearest this many are used, however far
+GROUND_MIN_POINTS = 1000
 
 
 @dataclass
@@ -182,6 +186,11 @@ class Frontend:
         if n and (self.ground.normal is None or self._frame % p.ground_every_n_frames == 0 or RELEARN in events):
             near = r2 <= p.ground_max_range_m**2
             cand = np.flatnonzero(near if fg is None else near & ~fg)  # indices: a mask copy of ~10^5 rows is slow
+            if cand.size < GROUND_MIN_POINTS:
+                bg = np.arange(r2.size) if fg is None else np.flatnonzero(~fg)
+                if bg.size > GROUND_MIN_POINTS:
+                    bg = bg[np.argpartition(r2[bg], GROUND_MIN_POINTS - 1)[:GROUND_MIN_POINTS]]
+                cand = np.sort(bg)
             if cand.size > p.ransac_points:
                 cand = cand[self.rng.choice(cand.size, p.ransac_points, replace=False)]
             ground_points = np.take(pts, cand, axis=0).astype(np.float64)

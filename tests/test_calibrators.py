@@ -142,6 +142,14 @@ def test_a_high_pole_that_sees_the_road_in_about_one_ring_keeps_its_tilt():
     assert r["ready"] and r["err_deg"] <= 0.05, r
 
 
+def test_a_hires_vlp16_12_m_up_finds_its_road_plane_beyond_the_ground_range():
+    # its lowest beam (-10 deg) meets the ground 68 m out, beyond ground_max_range_m = 60 m: before its road
+    # plane was taken from the nearest ground, however far, the sensors plan's cell fitted no vehicle
+    r = shared_run(plan_cell("sensors", {"sensor.model": "velodyne-vlp16-hires", "mount.height_m": 12.0}),
+                   ("centreline",), settled_after_vehicles=10)["centreline"]
+    assert r["ready"] and r["vehicles"] >= 15 and r["err_deg"] <= 0.05 and r["worst_settled_deg"] <= 0.1, r
+
+
 @pytest.mark.parametrize(("height_m", "offset_m", "sign"), [(15.0, -22.0, 1.0), (3.0, 25.0, -1.0)])
 def test_the_issues_mount_envelope_holds_on_a_straight_road(height_m, offset_m, sign):
     # the mounts plan's corners of issue 8's envelope: a 15 m pole across the road (the reference lane the

@@ -80,3 +80,25 @@ def test_ground_model_accumulates_then_detects_a_jump():
     jumped = [gm.fit(_scene(rng, 1500, 300, R=R_b)[0]) for _ in range(2)]
     assert jumped == [False, True]  # one odd fit is not a jump, two are
     assert np.degrees(np.arccos(gm.normal @ R_b[2])) < 0.02
+
+
+def test_a_sensor_whose_ground_begins_beyond_the_ground_range_takes_its_plane_from_the_nearest_ground():
+    # a VLP-16 Hi-Res 12 m up: its lowest beam (-10 deg) meets the ground 68 m out, beyond ground_max_range_m
+    # (60 m), where only a pole's points lie; level and noiseless, the plane is z = -12 exactly
+    from calib.api import Scan
+    from calib.frontend import GROUND_MIN_POINTS, Frontend
+    from calib.params import Wen2023Params
+
+    height_m, az = 12.0, np.radians(np.arange(0.0, 360.0, 0.2))
+    rings = [height_m / np.tan(np.radians(e)) for e in (10.0, 8.67, 7.33)]  # 68, 78, 93 m
+    ground = np.vstack([np.column_stack([r * np.cos(az), r * np.sin(az), np.full(az.size, -height_m)]) for r in rings])
+    pole = np.column_stack([np.full(73, 3.0), np.full(73, 1.0), np.linspace(-height_m, 0.0, 73)])
+    points = np.vstack([pole, ground]).astype(np.float32)
+    params = Wen2023Params()
+    assert np.count_nonzero(np.linalg.norm(points, axis=1) <= params.ground_max_range_m) < GROUND_MIN_POINTS
+    front = Frontend(params)
+    for k in range(3):
+        front.step(Scan(points=points, time=np.zeros(len(points), np.float32), stamp=0.1 * k), None)
+    assert front.ground.normal is not None
+    np.testing.assert_allclose(np.abs(front.ground.normal), [0.0, 0.0, 1.0], atol=1e-6)
+    assert abs(front.ground.d) == pytest.approx(height_m, abs=1e-5)
