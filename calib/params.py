@@ -58,7 +58,8 @@ class Wen2023Params:
     # below the road, within 0.1 m, tilted the plane by ~0.015 deg)
     ransac_points: int = _p(4000, 10, 10000000)  # background subsample per fit
     ground_every_n_frames: int = _p(5, 1, 100000)
-    ground_max_range_m: float = _p(60.0, 1.0, 2000.0)  # [m] ground fit: nearer background points (or the nearest GROUND_MIN_POINTS)
+    # [m] the ground fit's background points are nearer (or the nearest frontend.GROUND_MIN_POINTS)
+    ground_max_range_m: float = _p(60.0, 1.0, 2000.0)
     max_tilt_deg: float = _p(45.0, 0.0, 89.0)  # [deg] steeper planes are never the road
     ground_jump_deg: float = _p(0.3, 0.01, 45.0)  # [deg] normal change that signals a mount change
     max_diag_points: int = _p(5000, 0, 10000000)
