@@ -84,12 +84,14 @@ class RoadFit:
 
 
 def _join_across_station(tracks: list[tuple[np.ndarray, np.ndarray, np.ndarray]], time_tol_s: float = 0.35,
-                         lateral_tol_m: float = 1.0, speed_tol_mps: float = 3.0) -> list[list[int]]:
+                         lateral_tol_m: float = 1.0, speed_tol_mps: float = 3.0,
+                         shape: tuple | None = None) -> list[list[int]]:
     """Groups of indices into tracks [(s, l, t)], each one vehicle: a track that ends before the station
     and one that starts beyond it in the same direction, where their speeds bring the first there in
     time (within time_tol_s), at its speed (within speed_tol_mps) and on its line (within lateral_tol_m:
     across the gap the lateral position moves by the mean of the two end slopes times the gap, exact for a
-    constant curvature); only pairs without a rival candidate."""
+    constant curvature; or, with a fitted `shape` (coef, s0, kappa), the two halves' own offsets from it
+    agree); only pairs without a rival candidate."""
     ends = np.array([_end_motion(s, l, t) for s, l, t in tracks]).reshape(-1, 3)
     v, slope_in, slope_out = ends.T
     s_first = np.array([s[0] for s, _, _ in tracks])
@@ -108,8 +110,12 @@ def _join_across_station(tracks: list[tuple[np.ndarray, np.ndarray, np.ndarray]]
     gap_m = s_first[None, :] - s_last[:, None]
     with np.errstate(divide="ignore", invalid="ignore"):
         late = (t_first[None, :] - t_last[:, None]) - gap_m / (0.5 * (v[:, None] + v[None, :]))
-    lateral = l_first[None, :] - l_last[:, None] - 0.5 * (slope_out[:, None] + slope_in[None, :]) * gap_m
-    ok &= (np.abs(late) <= time_tol_s) & (np.abs(lateral) <= lateral_tol_m) & (
+    slope_m = 0.5 * (slope_out[:, None] + slope_in[None, :]) * gap_m  # the mean end slope across the gap
+    lateral = np.abs(l_first[None, :] - l_last[:, None] - slope_m)
+    if shape is not None:
+        off = np.array([_shape_offset(s, l, shape) for s, l, _ in tracks])
+        lateral = np.minimum(lateral, np.abs(off[None, :] - off[:, None]))
+    ok &= (np.abs(late) <= time_tol_s) & (lateral <= lateral_tol_m) & (
         np.abs(v[None, :] - v[:, None]) <= speed_tol_mps)
     ii, jj = np.nonzero(ok)
     cand = [(float(abs(late[i, j])), int(i), int(j)) for i, j in zip(ii, jj)]
@@ -124,6 +130,16 @@ def _join_across_station(tracks: list[tuple[np.ndarray, np.ndarray, np.ndarray]]
             partner[i] = j
             taken.add(j)
     return [[i, partner[i]] if i in partner else [i] for i in range(len(tracks)) if i not in taken]
+
+
+def _shape_offset(s: np.ndarray, l: np.ndarray, shape: tuple) -> float:
+    """A track's mean lateral offset from a fitted shape (coef, s0, kappa), the lane's terms at that
+    offset."""
+    coef, s0, kappa = shape
+    lb = float(np.mean(l))
+    for _ in range(3):
+        lb = float(np.mean(l - _design(s, np.full(s.size, lb), s0, kappa) @ coef))
+    return lb
 
 
 def _end_motion(s: np.ndarray, l: np.ndarray, t: np.ndarray, part: float = 0.3) -> tuple[float, float, float]:
@@ -468,7 +484,7 @@ class RoadModel:
         return model_deg, jack_deg
 
     def _fit_once(self, x: np.ndarray, normal: np.ndarray, w: float,
-                  leave_out: tuple[int, int] | None) -> RoadFit | None:
+                  leave_out: tuple[int, int] | None, shape: tuple | None = None) -> RoadFit | None:
         coords, y = self._frame_coords(x, normal, leave_out)
         sel = []
         for s, l, t in coords:
@@ -479,14 +495,18 @@ class RoadModel:
             return None
         # a vehicle lost in the blind zone and found again beyond it: one driver's line, one offset, which
         # ties the two sides' lateral positions together across the zone
-        groups = _join_across_station(sel)
+        groups = _join_across_station(sel, shape=None if shape is None else shape[:3])
+        # a refit on halves joined against a fitted shape keeps that shape's columns and arcs: joined halves
+        # leave a parabola's misfit across the zone that no separate offset takes up, and terms enter on it
+        # (a 200 m exit's refit took s² and a lane term, 0.16° off)
+        pinned = {} if shape is None else {"kappa": shape[2], "prior": shape[:3], "shape": shape[3]}
         keep = np.ones(len(groups), bool)
         for npass in range(REJECT_PASSES):
-            res = self._solve(_merged(sel, groups, keep), w)
+            res = self._solve(_merged(sel, groups, keep), w, **pinned)
             if res is None:
                 return None
             coef, s0 = res[0], res[4]
-            rms = _group_rms([_merge(sel, g) for g in groups], coef, s0)
+            rms = _group_rms([_merge(sel, g) for g in groups], coef, s0, pinned.get("kappa", _NO_ARC))
             new = rms <= self._reject_limit(rms[keep])
             # a joined pair that misfits may be a wrong match: its halves are judged on their own
             bad = {k for k, g in enumerate(groups) if len(g) > 1 and not new[k]}
@@ -507,17 +527,17 @@ class RoadModel:
                 break
             keep = new
         else:  # out of passes: the fit of the trajectories kept last
-            res = self._solve(_merged(sel, groups, keep), w)
+            res = self._solve(_merged(sel, groups, keep), w, **pinned)
             if res is None:
                 return None
-        keep, res = self._drop_influential(sel, groups, keep, res, w)
+        keep, res = self._drop_influential(sel, groups, keep, res, w, pinned)
         coef, s0 = res[0], res[4]
         # the jump's columns are parabolas until a fit says how curved its sides are; then circles of
         # those curvatures, refitted until they agree; the trimming judges positions against the last
         # (and each lane's offset from the last fit's arcs: `_own_offset`)
         tracks = _merged(sel, groups, keep)
         l_ref = float(np.median([_lane_offset(s, l) for s, l in tracks]))  # the lanes' middle
-        kappa, prior = _NO_ARC, None
+        kappa, prior = (_NO_ARC, None) if shape is None else (shape[2], shape[:3])
         for _ in range(ARC_ITERATIONS):
             bent = _arc_curvatures(coef, s0, l_ref) if _one_sided_bend(res[6]) else _NO_ARC
             if np.allclose(bent, kappa, rtol=0.02, atol=1e-5) and (kappa == _NO_ARC or prior[2] != _NO_ARC):
@@ -534,11 +554,23 @@ class RoadModel:
         if res is None:
             return None
         coef, slope, sigma, resid, s0, used, cols = res
+        if shape is None and kappa != _NO_ARC:
+            # a bend's entry or exit on its arcs: a vehicle's halves across the blind zone are judged again
+            # against this shape. The mean of the end slopes misses such a lateral move by up to a metre (a
+            # 200 m bend ending 6 m past the station), so few were joined, and joined halves are what pins
+            # the jump's place. The refit is taken where it is no less certain: halves the shape cannot
+            # join without strain (a 100 m bend's entry) leave it less so
+            joined = sorted(tuple(g) for g in groups if len(g) > 1)
+            rejoined = _join_across_station(sel, shape=(coef, s0, kappa))
+            if sorted(tuple(g) for g in rejoined if len(g) > 1) != joined:
+                again = self._fit_once(x, normal, w, leave_out, shape=(coef, s0, kappa, cols))
+                if again is not None and again.slope_sigma_rad <= sigma:
+                    return again
         t = x + slope * y
         t /= np.linalg.norm(t)
         return RoadFit(t, sigma, used, int(np.count_nonzero(~keep)), resid, x, y, coef, s0, w, cols, kappa)
 
-    def _drop_influential(self, sel, groups, keep: np.ndarray, res, w: float):
+    def _drop_influential(self, sel, groups, keep: np.ndarray, res, w: float, pinned: dict):
         """(keep, res) less the trajectories that bend the shape to themselves: the kept groups misfitting
         by more than INFLUENCE_RATIO times the median go together where the others then fit INFLUENCE_GAIN
         times better and each of them misfits that fit beyond the rejection limit (repeated while some
@@ -550,7 +582,7 @@ class RoadModel:
         sigma of 41°)."""
         merged = [_merge(sel, g) for g in groups]
         while True:
-            rms = _group_rms(merged, res[0], res[4])
+            rms = _group_rms(merged, res[0], res[4], pinned.get("kappa", _NO_ARC))
             kept = np.flatnonzero(keep)
             worst = kept[rms[kept] > INFLUENCE_RATIO * np.median(rms[kept])]
             others = np.setdiff1d(kept, worst)
@@ -558,10 +590,10 @@ class RoadModel:
                 return keep, res
             trial = keep.copy()
             trial[worst] = False
-            alt = self._solve(_merged(sel, groups, trial), w)
+            alt = self._solve(_merged(sel, groups, trial), w, **pinned)
             if alt is None:
                 return keep, res
-            rms_alt = _group_rms(merged, alt[0], alt[4])
+            rms_alt = _group_rms(merged, alt[0], alt[4], pinned.get("kappa", _NO_ARC))
             if not (INFLUENCE_GAIN * np.median(rms_alt[others]) <= np.median(rms[others])
                     and np.all(rms_alt[worst] > self._reject_limit(rms_alt[others]))
                     and alt[2] <= INFLUENCE_SIGMA_RATIO * res[2]):

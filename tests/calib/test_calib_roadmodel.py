@@ -463,6 +463,26 @@ def test_a_bend_seen_on_one_side_of_the_station_is_extrapolated_on_its_circle(ra
     assert fit.s0 == pytest.approx(s0_m, abs=0.3)
 
 
+@pytest.mark.parametrize("radius_m", [200.0, -200.0])
+def test_a_vehicles_halves_across_a_bends_exit_are_joined_on_the_fitted_shape(radius_m):
+    # the station 6 m inside a 200 m bend that ends 6 m past it, nothing seen within 20 m: across the 40 m
+    # gap a vehicle moves sideways by (0.13 rad / 2) * 14 m = 0.9 m more than the mean of its halves' end
+    # slopes says, and that rule joins none of them (40 trajectories); against the fitted exit the halves'
+    # offsets agree within their 5 mm wander, and all 20 vehicles are joined. Each then pins the place of
+    # the bend's end with its one offset: the tangent is within 0.006° (0.012-0.014° with the halves apart),
+    # its sigma 0.002°
+    rng = np.random.default_rng(1)
+    model = RoadModel()
+    _fill(model, lambda s: np.minimum(s, 6.0) / radius_m, rng, n=20, blind_m=20.0, mount_deg=3.0, wander_m=0.005)
+    tracks = [(s, l, t) for s, l, t in model._frame_coords(_rotz(3.0) @ X, UP)[0]]
+    assert all(len(g) == 1 for g in _join_across_station(tracks))
+    fit = model.fit(_rotz(3.5) @ X, UP)
+    assert fit.tracks == 20 and fit.rejected == 0
+    err = np.degrees(np.arctan2(fit.tangent[1], fit.tangent[0])) - 3.0
+    assert abs(err) < 0.008
+    assert fit.s0 == pytest.approx(6.0, abs=0.05)
+
+
 @pytest.mark.parametrize("radius_m", [300.0, -300.0])
 def test_a_banked_bends_cross_slope_is_read_across_its_lanes_curves(radius_m):
     # a 6 % bank on a 300 m bend: the height is the cross slope times the distance across the lanes' curves
