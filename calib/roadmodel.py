@@ -498,7 +498,7 @@ class RoadModel:
         groups = _join_across_station(sel, shape=None if shape is None else shape[:3])
         # a refit on halves joined against a fitted shape keeps that shape's columns and arcs: joined halves
         # leave a parabola's misfit across the zone that no separate offset takes up, and terms enter on it
-        # (a 200 m exit's refit took s² and a lane term, 0.16° off)
+        # (on a synthetic 200 m exit the refit took s² and a lane term, 0.16° off)
         pinned = {} if shape is None else {"kappa": shape[2], "prior": shape[:3], "shape": shape[3]}
         keep = np.ones(len(groups), bool)
         for npass in range(REJECT_PASSES):

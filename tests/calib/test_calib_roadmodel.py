@@ -469,11 +469,12 @@ def test_a_vehicles_halves_across_a_bends_exit_are_joined_on_the_fitted_shape(ra
     # gap a vehicle moves sideways by (0.13 rad / 2) * 14 m = 0.9 m more than the mean of its halves' end
     # slopes says, and that rule joins none of them (40 trajectories); against the fitted exit the halves'
     # offsets agree within their 5 mm wander, and all 20 vehicles are joined. Each then pins the place of
-    # the bend's end with its one offset: the tangent is within 0.006° (0.012-0.014° with the halves apart),
-    # its sigma 0.002°
+    # the bend's end with its one offset: the tangent is within 0.004-0.0065° (0.012-0.014° with the
+    # halves apart), its sigma 0.002°
     rng = np.random.default_rng(1)
     model = RoadModel()
-    _fill(model, lambda s: np.minimum(s, 6.0) / radius_m, rng, n=20, blind_m=20.0, mount_deg=3.0, wander_m=0.005)
+    _fill(model, lambda s: np.minimum(s, 6.0) / radius_m, rng, n=20, blind_m=20.0, mount_deg=3.0,
+          wander_m=0.005)
     tracks = [(s, l, t) for s, l, t in model._frame_coords(_rotz(3.0) @ X, UP)[0]]
     assert all(len(g) == 1 for g in _join_across_station(tracks))
     fit = model.fit(_rotz(3.5) @ X, UP)
