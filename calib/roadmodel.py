@@ -484,7 +484,10 @@ class RoadModel:
         return model_deg, jack_deg
 
     def _fit_once(self, x: np.ndarray, normal: np.ndarray, w: float,
-                  leave_out: tuple[int, int] | None, shape: tuple | None = None) -> RoadFit | None:
+                  leave_out: tuple[int, int] | None, shape: tuple | None = None,
+                  groups: list[list[int]] | None = None) -> RoadFit | None:
+        """One fit (`fit`); shape (coef, s0, kappa, columns) and groups: a refit on the halves that shape
+        joined (`_join_across_station` of the same trajectories), its columns and arcs pinned."""
         coords, y = self._frame_coords(x, normal, leave_out)
         sel = []
         for s, l, t in coords:
@@ -495,7 +498,8 @@ class RoadModel:
             return None
         # a vehicle lost in the blind zone and found again beyond it: one driver's line, one offset, which
         # ties the two sides' lateral positions together across the zone
-        groups = _join_across_station(sel, shape=None if shape is None else shape[:3])
+        if groups is None:
+            groups = _join_across_station(sel)
         # a refit on halves joined against a fitted shape keeps that shape's columns and arcs: joined halves
         # leave a parabola's misfit across the zone that no separate offset takes up, and terms enter on it
         # (on a synthetic 200 m exit the refit took s² and a lane term, 0.16° off)
@@ -563,7 +567,8 @@ class RoadModel:
             joined = sorted(tuple(g) for g in groups if len(g) > 1)
             rejoined = _join_across_station(sel, shape=(coef, s0, kappa))
             if sorted(tuple(g) for g in rejoined if len(g) > 1) != joined:
-                again = self._fit_once(x, normal, w, leave_out, shape=(coef, s0, kappa, cols))
+                again = self._fit_once(x, normal, w, leave_out, shape=(coef, s0, kappa, cols),
+                                       groups=rejoined)
                 if again is not None and again.slope_sigma_rad <= sigma:
                     return again
         t = x + slope * y
