@@ -61,21 +61,24 @@ def run_dir(tmp_path_factory):
     return out
 
 
-def _ctrl_c_default() -> None:
-    """The child's Ctrl-C, before exec: its default. A shell that starts the suite in the background
-    (`.ci/run &`) ignores SIGINT for it, children inherit that, and Python then never raises
-    KeyboardInterrupt: the SIGINT the tests send would be lost."""
-    signal.signal(signal.SIGINT, signal.SIG_DFL)
+@pytest.fixture
+def ctrl_c_reaches_children():
+    """Ctrl-C handled in this process while the test runs, so the servers it starts get Ctrl-C's default at
+    exec. A shell that starts the suite in the background (`.ci/run &`) ignores SIGINT for it, children
+    inherit an ignored signal, and Python then never raises KeyboardInterrupt: the tests' SIGINT was lost."""
+    before = signal.signal(signal.SIGINT, signal.default_int_handler)
+    yield
+    signal.signal(signal.SIGINT, before)
 
 
+@pytest.mark.usefixtures("ctrl_c_reaches_children")
 def test_the_served_recording_loads_in_headless_chromium(run_dir, tmp_path):
     from playwright.sync_api import sync_playwright
 
     web_port, grpc_port = _free_port(), _free_port()
     proc = subprocess.Popen([sys.executable, "-m", "tools.cli", "view", "--web", str(run_dir), "--web-port",
                              str(web_port), "--grpc-port", str(grpc_port)],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            preexec_fn=_ctrl_c_default)
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         line = proc.stdout.readline()  # printed once both servers listen
         assert line.startswith(f"serving {run_dir / 'recording.rrd'} at http://127.0.0.1:{web_port}/?url="), line
@@ -122,6 +125,7 @@ def test_view_without_a_display_says_so_in_one_line(run_dir):
     assert "no display" in proc.stderr and "roadcal view --web" in proc.stderr
 
 
+@pytest.mark.usefixtures("ctrl_c_reaches_children")
 def test_run_serve_web_serves_on_loopback_until_ctrl_c_and_still_writes_the_file(tmp_path):
     from sim.loop.record import read_recording
 
@@ -129,8 +133,7 @@ def test_run_serve_web_serves_on_loopback_until_ctrl_c_and_still_writes_the_file
     out = tmp_path / "live"
     proc = subprocess.Popen([sys.executable, "-m", "tools.cli", "run", "straight", "--duration", "1", "--quiet",
                              "--serve-web", "--web-port", str(web_port), "--grpc-port", str(grpc_port),
-                             "--out", str(out)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            preexec_fn=_ctrl_c_default)
+                             "--out", str(out)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         first = proc.stdout.readline()  # before the run starts: the URL to open while it runs
         assert first.startswith(f"web viewer (live): http://127.0.0.1:{web_port}/?url=rerun%2Bhttp%3A%2F%2F"
